@@ -1,0 +1,75 @@
+# GEM for ROS 2 — set-up, build, tests and demo on a plain Debian/CPython 3.11 machine.
+#   make setup   create .venv, install the pinned dependencies, build gem_msgs + gem_ros (idempotent)
+#   make test    set-up, then the whole test suite
+#   make demo    set-up, then the end-to-end demo into out/demo/
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3
+VENV := .venv
+ROOT := $(abspath .)
+VPREFIX := $(ROOT)/$(VENV)
+PY := $(VPREFIX)/bin/python
+SITE := $(VENV)/lib/python3.11/site-packages
+STAMPS := $(VENV)/.stamps
+PYTEST_ARGS ?=
+
+MSG_FILES := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv) msg_defs/CMakeLists.txt msg_defs/package.xml
+KERNEL_SOURCES := $(wildcard gem_core/kernels/*.cpp gem_core/kernels/*.py)
+
+.PHONY: help setup build kernels sample test demo bench lock clean
+
+help:
+	@echo "make setup | make test | make demo | make bench | make clean"
+
+setup: $(STAMPS)/deps $(STAMPS)/build $(STAMPS)/kernels
+
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
+
+# Pinned dependencies (requirements.lock), then the wheels' build-farm paths rewritten for CMake.
+$(STAMPS)/deps: requirements.lock | $(VENV)/bin/python
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	$(PY) tools/fix_ros_cmake_paths.py $(VPREFIX)
+	@mkdir -p $(STAMPS) && touch $@
+
+# gem_msgs (ament_cmake) and gem_ros (ament_python) built by colcon straight into the venv prefix, so the
+# venv holds share/ament_index/.../gem_ros and lib/gem_ros/gem_node like any ROS install prefix.
+$(STAMPS)/build: $(STAMPS)/deps $(MSG_FILES) setup.py setup.cfg package.xml resource/gem_ros
+	AMENT_PREFIX_PATH=$(VPREFIX) CMAKE_PREFIX_PATH=$(VPREFIX) $(VPREFIX)/bin/colcon --log-base build/log build \
+	  --base-paths . msg_defs --merge-install --install-base $(VPREFIX) --build-base build/colcon \
+	  --symlink-install --event-handlers console_direct- \
+	  --cmake-args -DBUILD_TESTING=OFF -DPython3_EXECUTABLE=$(PY)
+	@# colcon's develop-mode hook only reaches PYTHONPATH when its setup file is sourced; a .pth makes the
+	@# venv's interpreter see gem_core / gem_ros / bags without sourcing anything.
+	echo "$(ROOT)/build/colcon/gem_ros" > $(SITE)/gem_ros_develop.pth
+	@mkdir -p $(STAMPS) && touch $@
+
+# The fused C++/OpenMP splat kernel, compiled once into .build/torch_extensions.
+$(STAMPS)/kernels: $(STAMPS)/build $(KERNEL_SOURCES)
+	@if [ -f gem_core/kernels/build.py ]; then $(PY) -m gem_core.kernels.build; fi
+	@mkdir -p $(STAMPS) && touch $@
+
+build: $(STAMPS)/build
+
+kernels: $(STAMPS)/kernels
+
+sample: setup
+	@if [ -f bags/make_sample.py ]; then $(PY) -m bags.make_sample; fi
+
+test: setup sample
+	source ./env.sh && python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS) tests
+
+demo: setup sample
+	source ./env.sh && python -m gem_ros.demo --out out/demo
+
+bench: setup
+	source ./env.sh && python bench/splat.py && python bench/model.py
+
+# Re-pin requirements.lock from the current venv (after changing requirements.in and installing it).
+lock:
+	( echo "# Generated from requirements.in by: make lock  (pip freeze of a working .venv). Do not edit by hand."; \
+	  $(PY) -m pip freeze --all --exclude-editable | grep -vE '^(pip|gem.ros)==' | sed 's/^torch==\(.*\)+cpu$$/torch==\1/' ) > requirements.lock
+
+clean:
+	rm -rf $(VENV) build install log .build

@@ -1,0 +1,198 @@
+"""Typed, frozen configuration for GEM: the voxel grid, the model and training.
+
+Presets are named instances (``PAPER``, ``SMALL`` and the ablations); command-line tools override
+single fields with ``dataclasses.replace``. ``tests/test_config.py`` diffs the presets so that a silent
+change shows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from gem_core.classes import NUM_CLASSES
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The Occ3D voxel grid, in the ego frame (x forward, y left, z up; metres).
+
+    Voxel [i, j, k] has its centre at (x_min + (i + 0.5) * voxel_size, ...). Defaults are Occ3D-nuScenes:
+    200 x 200 x 16 voxels of 0.4 m over x, y in [-40, 40] m and z in [-1, 5.4] m.
+    """
+
+    x_range: tuple[float, float] = (-40.0, 40.0)
+    y_range: tuple[float, float] = (-40.0, 40.0)
+    z_range: tuple[float, float] = (-1.0, 5.4)
+    voxel_size: float = 0.4
+
+    def __post_init__(self) -> None:
+        if self.voxel_size <= 0:
+            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
+        for name in ("x_range", "y_range", "z_range"):
+            lo, hi = getattr(self, name)
+            if not hi > lo:
+                raise ValueError(f"{name} must be (low, high) with high > low, got {(lo, hi)}")
+            n = (hi - lo) / self.voxel_size
+            if abs(n - round(n)) > 1e-6:
+                raise ValueError(f"{name} {(lo, hi)} is not a whole number of {self.voxel_size} m voxels")
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(X, Y, Z) voxel counts."""
+        return tuple(
+            int(round((hi - lo) / self.voxel_size)) for lo, hi in (self.x_range, self.y_range, self.z_range)
+        )  # type: ignore[return-value]
+
+    @property
+    def origin(self) -> tuple[float, float, float]:
+        """Lower corner (x_min, y_min, z_min) of the grid, metres."""
+        return (self.x_range[0], self.y_range[0], self.z_range[0])
+
+    @property
+    def num_classes(self) -> int:
+        return NUM_CLASSES
+
+
+OCC3D_GRID = GridConfig()
+
+__all__ = ["GridConfig", "OCC3D_GRID"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The GEM network. Field meanings follow the paper's symbols (Q Gaussians, D channels, M latents).
+
+    Owned by gem_core/model.py and friends; extend with new fields (with defaults), never rename silently.
+    The defaults are the paper's setting (``PAPER``); ``SMALL`` is the CPU-trainable one.
+    """
+
+    num_gaussians: int = 25_600          # Q
+    embed_dim: int = 256                 # D
+    num_latents: int = 1_280             # M, induced-attention latents
+    num_blocks: int = 3                  # refiner blocks
+    num_heads: int = 8
+    backbone_depth: int = 50             # ResNet 18 / 34 / 50
+    image_size: tuple[int, int] = (256, 704)   # (H, W) network input
+    num_cameras: int = 6
+    num_history: int = 5                 # keyframes, 2 s at 2 Hz
+    frame_dt: float = 0.5                # s between keyframes
+    horizon: float = 3.0                 # s, forecast horizon
+    num_waypoints: int = 6               # planning steps, frame_dt apart
+    velocity_mode: str = "decoupled"     # "decoupled" (v_scene + α v_dyn) or "unified"
+    covariance: str = "structured"       # "structured" (Σ_{s|t}, σ_t) or "full4d"
+    anchor_init: str = "random"          # "random" or "lidar"
+    grid: GridConfig = field(default_factory=GridConfig)
+    # --- backbone / FPN -------------------------------------------------------------------------
+    fpn_channels: int = 256              # C, channels of every FPN level
+    fpn_strides: tuple[int, ...] = (8, 16, 32)   # FPN levels used by the sampler (subset of 8/16/32)
+    backbone_frozen_bn: bool = False     # keep ResNet BatchNorm in eval mode (statistics frozen)
+    # --- refiner ---------------------------------------------------------------------------------
+    num_points: int = 4                  # P sampling points per Gaussian (each seen in all T frames)
+    offset_scale: float = 2.0            # m, bound of the spatial sampling offsets around μ_s
+    offset_time_scale: float = 0.5       # s, bound of the temporal sampling offsets around μ_t
+    mixing_groups: int = 8               # channel groups of the adaptive mixing
+    mixing_out_points: int = 16          # points after adaptive point mixing
+    ffn_dim: int = 512                   # hidden width of the refiner FFN
+    rectify_scale: float = 1.0           # bound of one block's anchor step (logit units, normalised)
+    time_span: tuple[float, float] = (-2.0, 3.0)   # s, range of the temporal anchors μ_t
+    # --- heads -----------------------------------------------------------------------------------
+    scale_range: tuple[float, float] = (0.05, 2.0)  # m, bounds of the spatial scales
+    sigma_t_min: float = 0.05            # s, lower bound of the temporal scale σ_t
+    max_dynamic_speed: float = 30.0      # m/s, bound of |v_dyn| per axis (tanh)
+    ego_hidden_dim: int = 256            # width of the ego-state encoders
+
+    def __post_init__(self) -> None:
+        if self.velocity_mode not in ("decoupled", "unified"):
+            raise ValueError(f"velocity_mode must be 'decoupled' or 'unified', got {self.velocity_mode!r}")
+        if self.covariance not in ("structured", "full4d"):
+            raise ValueError(f"covariance must be 'structured' or 'full4d', got {self.covariance!r}")
+        if self.anchor_init not in ("random", "lidar"):
+            raise ValueError(f"anchor_init must be 'random' or 'lidar', got {self.anchor_init!r}")
+        if self.backbone_depth not in (18, 34, 50):
+            raise ValueError(f"backbone_depth must be 18, 34 or 50, got {self.backbone_depth}")
+        positive = ("num_gaussians", "embed_dim", "num_latents", "num_blocks", "num_heads", "num_cameras",
+                    "num_history", "num_waypoints", "fpn_channels", "num_points", "mixing_groups",
+                    "mixing_out_points", "ffn_dim", "ego_hidden_dim")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"ModelConfig.embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+        if self.fpn_channels % self.mixing_groups:
+            raise ValueError(
+                f"ModelConfig.fpn_channels {self.fpn_channels} is not divisible by mixing_groups {self.mixing_groups}")
+        if not self.fpn_strides or any(s not in (8, 16, 32) for s in self.fpn_strides) \
+                or len(set(self.fpn_strides)) != len(self.fpn_strides):
+            raise ValueError(f"ModelConfig.fpn_strides must be distinct values from (8, 16, 32), got {self.fpn_strides}")
+        h, w = self.image_size
+        if h < 32 or w < 32:
+            raise ValueError(f"ModelConfig.image_size {self.image_size} must be at least 32 x 32 pixels")
+        lo, hi = self.scale_range
+        if not 0 < lo < hi:
+            raise ValueError(f"ModelConfig.scale_range must be (low, high) with 0 < low < high, got {self.scale_range}")
+        if not self.time_span[1] > self.time_span[0]:
+            raise ValueError(f"ModelConfig.time_span must be (low, high) with high > low, got {self.time_span}")
+        for name in ("frame_dt", "horizon", "sigma_t_min", "max_dynamic_speed", "offset_scale",
+                     "offset_time_scale", "rectify_scale"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def history_span(self) -> float:
+        """s, time covered by the history frames ((num_history - 1) * frame_dt)."""
+        return (self.num_history - 1) * self.frame_dt
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and supervision (paper defaults)."""
+
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    epochs: int = 20
+    batch_size: int = 1
+    warmup_iters: int = 500
+    grad_clip: float = 35.0
+    ce_weight: float = 6.0
+    lovasz_weight: float = 1.0
+    plan_weight: float = 1.0
+    use_camera_mask: bool = True
+    seed: int = 0
+
+
+
+# --- presets ---------------------------------------------------------------------------------------
+PAPER = ModelConfig()
+"""The paper's setting: Q 25,600, D 256, M 1,280, 3 blocks, ResNet-50, 256x704, 6 cameras, 5 frames."""
+
+SMALL = ModelConfig(
+    num_gaussians=2_048,
+    embed_dim=64,
+    num_latents=64,
+    num_blocks=2,
+    num_heads=4,
+    backbone_depth=18,
+    image_size=(96, 160),
+    fpn_channels=64,
+    fpn_strides=(8, 16),
+    num_points=2,
+    mixing_groups=4,
+    mixing_out_points=8,
+    ffn_dim=128,
+    ego_hidden_dim=64,
+)
+"""CPU-trainable setting; the whole per-frame step fits the 400 ms target on a 2-core CPU."""
+
+GAUSSIANS_6400 = replace(PAPER, num_gaussians=6_400)
+GAUSSIANS_12800 = replace(PAPER, num_gaussians=12_800)
+UNIFIED_VELOCITY = replace(PAPER, velocity_mode="unified")
+FULL_4D = replace(PAPER, covariance="full4d")
+
+PRESETS: dict[str, ModelConfig] = {
+    "PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400, "GAUSSIANS_12800": GAUSSIANS_12800,
+    "UNIFIED_VELOCITY": UNIFIED_VELOCITY, "FULL_4D": FULL_4D,
+}
+"""Named presets, for command-line tools that pick one by name (``--preset SMALL``)."""
+
+__all__ += ["ModelConfig", "TrainConfig", "PAPER", "SMALL", "GAUSSIANS_6400", "GAUSSIANS_12800",
+            "UNIFIED_VELOCITY", "FULL_4D", "PRESETS"]

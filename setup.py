@@ -1,0 +1,35 @@
+"""ament_python package gem_ros: the GEM node, the gem_core model library and the bag tools."""
+
+from setuptools import find_packages, setup
+
+PACKAGE = "gem_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=["gem_core", "gem_core.*", "gem_ros", "gem_ros.*", "bags", "bags.*"]),
+    package_data={"bags": ["sample/*.md"], "gem_ros": ["config/*.yaml"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", ["gem_ros/config/gem_node.yaml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=False,
+    maintainer="GEM for ROS 2 maintainers",
+    maintainer_email="gem-ros@example.com",
+    description="GEM for ROS 2: 4D semantic Gaussian occupancy forecasting and planning",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    entry_points={
+        "console_scripts": [
+            "gem_node = gem_ros.node:main",
+            "gem-synth = gem_core.synth_cli:main",
+            "gem-train = gem_core.train:main",
+            "gem-eval = gem_core.evaluate:main",
+            "gem-nuscenes-to-bag = bags.convert_nuscenes:main",
+            "gem-replay = bags.replay:main",
+            "gem-bag-infer = bags.infer:main",
+        ],
+    },
+)
