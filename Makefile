@@ -14,7 +14,7 @@ SITE := $(VENV)/lib/python3.11/site-packages
 STAMPS := $(VENV)/.stamps
 PYTEST_ARGS ?=
 
-MSG_FILES := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv) msg_defs/CMakeLists.txt msg_defs/package.xml
+MSG_FILES := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv vendor/*/msg/*.msg) msg_defs/CMakeLists.txt msg_defs/package.xml
 KERNEL_SOURCES := $(wildcard gem_core/kernels/*.cpp gem_core/kernels/*.py)
 
 .PHONY: help setup build kernels sample test demo bench lock clean
@@ -35,9 +35,10 @@ $(STAMPS)/deps: requirements.lock | $(VENV)/bin/python
 
 # gem_msgs (ament_cmake) and gem_ros (ament_python) built by colcon straight into the venv prefix, so the
 # venv holds share/ament_index/.../gem_ros and lib/gem_ros/gem_node like any ROS install prefix.
+# vendor/ holds tf2_msgs (TFMessage), which PyPI lacks; a full ROS install has its own and skips vendor/.
 $(STAMPS)/build: $(STAMPS)/deps $(MSG_FILES) setup.py setup.cfg package.xml resource/gem_ros
 	AMENT_PREFIX_PATH=$(VPREFIX) CMAKE_PREFIX_PATH=$(VPREFIX) $(VPREFIX)/bin/colcon --log-base build/log build \
-	  --base-paths . msg_defs --merge-install --install-base $(VPREFIX) --build-base build/colcon \
+	  --base-paths . msg_defs vendor --merge-install --install-base $(VPREFIX) --build-base build/colcon \
 	  --symlink-install --event-handlers console_direct- \
 	  --cmake-args -DBUILD_TESTING=OFF -DPython3_EXECUTABLE=$(PY)
 	@# colcon's develop-mode hook only reaches PYTHONPATH when its setup file is sourced; a .pth makes the

@@ -26,6 +26,7 @@ def test_installed_tree_has_ros_package_layout() -> None:
     index = PREFIX / "share/ament_index/resource_index/packages"
     assert (index / "gem_ros").is_file(), f"{index}/gem_ros missing: run make setup"
     assert (index / "gem_msgs").is_file()
+    assert (index / "tf2_msgs").is_file(), "vendor/tf2_msgs (TFMessage for /tf) was not built"
     node = PREFIX / "lib/gem_ros/gem_node"
     assert node.is_file() and os.access(node, os.X_OK), f"{node} is not an executable"
     assert (PREFIX / "share/gem_ros/package.xml").is_file()
