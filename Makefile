@@ -55,8 +55,12 @@ build: $(STAMPS)/build
 
 kernels: $(STAMPS)/kernels
 
-sample: setup
-	@if [ -f bags/make_sample.py ]; then $(PY) -m bags.make_sample; fi
+# The sample bag (one synthetic scene, regenerated deterministically; not committed).
+SAMPLE_BAG := bags/sample/synth_sample
+$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels
+	$(PY) -m bags.make_sample --out $(SAMPLE_BAG)
+
+sample: $(SAMPLE_BAG)/metadata.yaml
 
 test: setup sample
 	source ./env.sh && python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS) tests

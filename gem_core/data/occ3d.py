@@ -1,0 +1,144 @@
+"""Occ3D-nuScenes ground truth: ``labels.npz`` files, ``annotations.json`` and the voxel grid.
+
+Layout: ``<root>/gts/<scene_name>/<sample_token>/labels.npz`` with keys ``semantics``, ``mask_lidar``,
+``mask_camera``, each uint8 [200, 200, 16] in axis order (x, y, z), in the ego frame at the keyframe's
+LIDAR_TOP timestamp. Voxel [i, j, k] has its centre at
+(x_min + (i + 0.5) v, y_min + (j + 0.5) v, z_min + (k + 0.5) v) (see ``GridConfig``).
+``<root>/annotations.json`` (Occ3D) holds ``train_split``, ``val_split`` and ``scene_infos``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gem_core.classes import FREE, NUM_CLASSES
+from gem_core.config import OCC3D_GRID, GridConfig
+
+LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
+
+
+class Occ3DFormatError(ValueError):
+    """An Occ3D file is missing keys, has the wrong shape/dtype or values; the message names the file."""
+
+
+@dataclass(frozen=True)
+class Occ3DLabels:
+    """The content of one ``labels.npz``.
+
+    Attributes:
+        semantics: [X, Y, Z] uint8 class indices 0..17 (17 = free).
+        mask_lidar: [X, Y, Z] bool lidar-visibility mask.
+        mask_camera: [X, Y, Z] bool camera-visibility mask.
+    """
+
+    semantics: np.ndarray
+    mask_lidar: np.ndarray
+    mask_camera: np.ndarray
+
+
+def label_path(root: str | Path, scene_name: str, sample_token: str) -> Path:
+    """``<root>/gts/<scene_name>/<sample_token>/labels.npz``."""
+    return Path(root) / "gts" / scene_name / sample_token / "labels.npz"
+
+
+def load_labels(path: str | Path, grid: GridConfig = OCC3D_GRID) -> Occ3DLabels:
+    """Read and validate one ``labels.npz``.
+
+    Raises:
+        FileNotFoundError: the file does not exist (message names it).
+        Occ3DFormatError: unreadable file, missing key, wrong shape or out-of-range class.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Occ3D label file {path} does not exist")
+    try:
+        with np.load(path) as data:
+            arrays = {}
+            for key in LABEL_KEYS:
+                if key not in data.files:
+                    raise Occ3DFormatError(f"Occ3D label file {path} lacks key {key!r} (has {data.files})")
+                arrays[key] = data[key]
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        if isinstance(exc, Occ3DFormatError):
+            raise
+        raise Occ3DFormatError(f"Occ3D label file {path} cannot be read: {exc}") from exc
+    for key, arr in arrays.items():
+        if arr.shape != grid.shape:
+            raise Occ3DFormatError(f"Occ3D label file {path}: {key} has shape {arr.shape}, expected {grid.shape}")
+    sem = arrays["semantics"]
+    if sem.size and int(sem.max()) >= NUM_CLASSES:
+        raise Occ3DFormatError(f"Occ3D label file {path}: semantics holds class {int(sem.max())} >= {NUM_CLASSES}")
+    return Occ3DLabels(
+        semantics=sem.astype(np.uint8, copy=False),
+        mask_lidar=arrays["mask_lidar"].astype(bool),
+        mask_camera=arrays["mask_camera"].astype(bool),
+    )
+
+
+def save_labels(path: str | Path, labels: Occ3DLabels) -> None:
+    """Write a ``labels.npz`` (uint8 arrays, compressed) byte-identically for identical content.
+
+    The archive is written with fixed zip timestamps so that the same labels give the same bytes.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {
+        "semantics": np.ascontiguousarray(labels.semantics, dtype=np.uint8),
+        "mask_lidar": np.ascontiguousarray(labels.mask_lidar, dtype=np.uint8),
+        "mask_camera": np.ascontiguousarray(labels.mask_camera, dtype=np.uint8),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for key in LABEL_KEYS:
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, arrays[key], allow_pickle=False)
+            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, buf.getvalue())
+    os.replace(tmp, path)
+
+
+def voxel_centres(grid: GridConfig = OCC3D_GRID) -> np.ndarray:
+    """[X, Y, Z, 3] float64 voxel-centre coordinates in the ego frame, metres."""
+    axes = [lo + (np.arange(n) + 0.5) * grid.voxel_size
+            for (lo, _), n in zip((grid.x_range, grid.y_range, grid.z_range), grid.shape)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def empty_labels(grid: GridConfig = OCC3D_GRID) -> Occ3DLabels:
+    """All-free, unobserved labels."""
+    return Occ3DLabels(np.full(grid.shape, FREE, np.uint8), np.zeros(grid.shape, bool), np.zeros(grid.shape, bool))
+
+
+def load_annotation_splits(path: str | Path) -> dict[str, list[str]]:
+    """``{"train": [...scene names], "val": [...]}`` from an Occ3D ``annotations.json``.
+
+    Raises:
+        Occ3DFormatError: not JSON, or ``train_split``/``val_split`` missing or not lists of names.
+    """
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            ann = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
+    out = {}
+    for split, key in (("train", "train_split"), ("val", "val_split")):
+        names = ann.get(key) if isinstance(ann, dict) else None
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise Occ3DFormatError(f"Occ3D annotations {path}: {key!r} must be a list of scene names")
+        out[split] = names
+    return out
+
+
+__all__ = [
+    "LABEL_KEYS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
+    "voxel_centres", "empty_labels", "load_annotation_splits",
+]
