@@ -95,6 +95,7 @@ class ModelConfig:
     ffn_dim: int = 512                   # hidden width of the refiner FFN
     rectify_scale: float = 1.0           # bound of one block's anchor step (logit units, normalised)
     time_span: tuple[float, float] = (-2.0, 3.0)   # s, range of the temporal anchors μ_t
+    sampler_checkpointing: bool = True   # recompute per-camera samples in backward (saves GPU memory)
     # --- heads -----------------------------------------------------------------------------------
     scale_range: tuple[float, float] = (0.05, 2.0)  # m, bounds of the spatial scales
     sigma_t_min: float = 0.05            # s, lower bound of the temporal scale σ_t
@@ -172,7 +173,7 @@ SMALL = ModelConfig(
     num_blocks=2,
     num_heads=4,
     backbone_depth=18,
-    image_size=(96, 160),
+    image_size=(128, 224),
     fpn_channels=64,
     fpn_strides=(8, 16),
     num_points=2,
@@ -180,6 +181,7 @@ SMALL = ModelConfig(
     mixing_out_points=8,
     ffn_dim=128,
     ego_hidden_dim=64,
+    sampler_checkpointing=False,
 )
 """CPU-trainable setting; the whole per-frame step fits the 400 ms target on a 2-core CPU."""
 

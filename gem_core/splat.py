@@ -12,7 +12,17 @@ Each Gaussian only touches the voxels within ``cutoff`` standard deviations (Mah
 d ≤ cutoff; its axis-aligned box has half-extent cutoff·√Σ_aa ≤ cutoff·σ_max). Voxels no Gaussian touches
 are free. Backends: ``"reference"`` (every Gaussian against every voxel, no cut-off; for tests on small
 grids), ``"torch"`` (vectorised local aggregation with an analytic, chunked backward; any device),
-``"cpp"`` (the fused CPU kernel of gem_core.kernels) and ``"auto"`` (cpp on CPU when it builds, else torch).
+``"cpp"`` (the fused CPU kernel of gem_core.kernels) and ``"auto"`` (cpp on CPU when it loads, else torch;
+``GEM_SPLAT_NO_COMPILE=1`` or ``gem_core.kernels.load(build_if_missing=False)`` at start-up: never compile).
+
+Inference (no input needs a gradient, or grad mode is off): the C++ backends skip Gaussians whose
+effective opacity is ≤ ``INFERENCE_MIN_OPACITY`` (they change no probability by more than about that) and
+keep no state for a backward; :func:`splat_sparse` then uses the kernel's sparse pass, which accumulates
+only the transmittance per voxel, thresholds it, and computes the class mixture only for the kept voxels;
+it never materialises the dense [B, T, X, Y, Z, 18] tensor, checks the inputs and prepares radii and c
+itself (no torch reductions or copies, each of which can cost a thread wake-up of milliseconds on a loaded
+machine), and selects exactly as the dense path does: same Σ⁻¹, so the occupancy is bitwise the dense C++
+forward's; c is renormalised in double, so a label may differ only where two classes tie to rounding.
 """
 
 from __future__ import annotations
@@ -29,12 +39,14 @@ from gem_core.config import OCC3D_GRID, GridConfig
 from gem_core.gaussians import SlicedGaussians
 from gem_core.kernels.cpu_splat import cpu_splat_extension
 
-__all__ = ["splat_to_voxels", "splat_sparse", "splat_reference", "SparseOccupancy", "voxel_centres", "Backend"]
+__all__ = ["splat_to_voxels", "splat_sparse", "splat_reference", "SparseOccupancy", "voxel_centres", "Backend",
+           "INFERENCE_MIN_OPACITY"]
 
 Backend = Literal["auto", "cpp", "torch", "reference"]
 
 OPACITY_EPS = 1e-6          # a_i is clamped to 1 − ε so that log-transmittance stays finite
 _MAX_PAIRS = 1 << 20        # torch path: (Gaussian, voxel) pairs processed per chunk
+INFERENCE_MIN_OPACITY = 1e-7  # C++ inference paths skip Gaussians with o·w(t) <= this
 
 
 @dataclass
@@ -136,7 +148,7 @@ class _CppSplat(torch.autograd.Function):
         ext = cpu_splat_extension()
         args = _grid_args(grid, cutoff)
         inputs = [x.contiguous() for x in (means, prec, opac, cls, radius)]
-        out, trans, mass = ext.forward(*inputs, *args, OPACITY_EPS)
+        out, trans, mass = ext.forward(*inputs, *args, OPACITY_EPS, True, 0.0)
         ctx.save_for_backward(out, trans, mass, *inputs)
         ctx.args = args
         return out
@@ -307,6 +319,31 @@ def splat_reference(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID) -> T
 # --------------------------------------------------------------------------------------------------------
 # Public entry points
 # --------------------------------------------------------------------------------------------------------
+def _needs_grad(sliced: SlicedGaussians) -> bool:
+    """Whether autograd must see the splat: grad mode on and some input tensor requires a gradient."""
+    return torch.is_grad_enabled() and any(
+        t.requires_grad for t in (sliced.means, sliced.covariances, sliced.opacity, sliced.class_probs))
+
+
+def _use_cpp(sliced: SlicedGaussians, backend: Backend) -> bool:
+    """Whether ``backend`` runs the C++ kernel for these inputs (raises when "cpp" cannot)."""
+    if backend not in ("auto", "cpp", "torch", "reference"):
+        raise ValueError(f"splat backend must be 'auto', 'cpp', 'torch' or 'reference', got {backend!r}")
+    on_cpu = sliced.means.device.type == "cpu"
+    if backend == "cpp":
+        if not on_cpu:
+            raise ValueError(f"splat backend 'cpp' needs CPU tensors, got {sliced.means.device}")
+        if cpu_splat_extension() is None:
+            raise RuntimeError("splat backend 'cpp' requested but the C++ kernel could not be loaded "
+                               "(build it with `make setup` or `python -m gem_core.kernels.build`)")
+        return True
+    return backend == "auto" and on_cpu and cpu_splat_extension() is not None
+
+
+def _contiguous_kernel_inputs(sliced: SlicedGaussians, cutoff: float) -> list[Tensor]:
+    return [x.contiguous() for x in _kernel_inputs(sliced, cutoff)]
+
+
 def splat_to_voxels(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, cutoff: float = 3.0,
                     backend: Backend = "auto") -> Tensor:
     """Splat sliced Gaussians into the voxel grid (differentiable w.r.t. every input tensor).
@@ -317,29 +354,68 @@ def splat_to_voxels(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, cuto
         grid: the voxel grid (default Occ3D 200 x 200 x 16, 0.4 m).
         cutoff: local-aggregation radius in standard deviations (Mahalanobis distance); ``math.inf`` touches
             every voxel. Ignored by the reference backend.
-        backend: "auto" (C++ kernel on CPU when it builds, else torch), "cpp", "torch" or "reference".
+        backend: "auto" (C++ kernel on CPU when it loads, else torch), "cpp", "torch" or "reference".
 
     Returns:
         [B, T, X, Y, Z, 18] probabilities summing to 1 over the last dim; index 17 = free = 1 − occupancy.
+        Without gradients the C++ backends skip Gaussians with o·w(t) ≤ ``INFERENCE_MIN_OPACITY``.
     """
-    if backend not in ("auto", "cpp", "torch", "reference"):
-        raise ValueError(f"splat backend must be 'auto', 'cpp', 'torch' or 'reference', got {backend!r}")
+    use_cpp = _use_cpp(sliced, backend)
     _check_inputs(sliced, cutoff)
     if sliced.num_gaussians == 0:
         return _all_free(sliced, grid)
     if backend == "reference":
         return splat_reference(sliced, grid)
-    on_cpu = sliced.means.device.type == "cpu"
-    if backend == "cpp":
-        if not on_cpu:
-            raise ValueError(f"splat backend 'cpp' needs CPU tensors, got {sliced.means.device}")
-        if cpu_splat_extension() is None:
-            raise RuntimeError("splat backend 'cpp' requested but the C++ kernel could not be built")
-    use_cpp = backend == "cpp" or (backend == "auto" and on_cpu and cpu_splat_extension() is not None)
-    inputs = _kernel_inputs(sliced, cutoff)
+    shape = (sliced.batch_size, sliced.num_times, *grid.shape, NUM_CLASSES)
+    if use_cpp and not _needs_grad(sliced):
+        ext = cpu_splat_extension()
+        out, _, _ = ext.forward(*_contiguous_kernel_inputs(sliced, cutoff), *_grid_args(grid, cutoff), OPACITY_EPS,
+                                False, INFERENCE_MIN_OPACITY)
+        return out.reshape(shape)
     fn = _CppSplat if use_cpp else _TorchLocalSplat
-    out = fn.apply(*inputs, grid, float(cutoff))
-    return out.reshape(sliced.batch_size, sliced.num_times, *grid.shape, NUM_CLASSES)
+    out = fn.apply(*_kernel_inputs(sliced, cutoff), grid, float(cutoff))
+    return out.reshape(shape)
+
+
+def _allowed_classes(classes: Sequence[int] | None, device: torch.device) -> Tensor | None:
+    """[17] bool mask of the labels to keep, or None for all."""
+    if classes is None:
+        return None
+    allowed = torch.zeros(NUM_SEMANTIC, dtype=torch.bool, device=device)
+    for c in classes:
+        if not 0 <= int(c) < NUM_SEMANTIC:
+            raise ValueError(f"splat_sparse classes must be in 0..{NUM_SEMANTIC - 1}, got {c}")
+        allowed[int(c)] = True
+    return allowed
+
+
+def _axis_centres(grid: GridConfig, device: torch.device, dtype: torch.dtype) -> list[Tensor]:
+    """Voxel-centre coordinates along x, y, z: [X], [Y], [Z] metres (the values of :func:`voxel_centres`)."""
+    return [lo + (torch.arange(n, device=device, dtype=dtype) + 0.5) * grid.voxel_size
+            for (lo, _), n in zip((grid.x_range, grid.y_range, grid.z_range), grid.shape)]
+
+
+def _splat_sparse_cpp(sliced: SlicedGaussians, grid: GridConfig, min_probability: float, allowed: Tensor | None,
+                      cutoff: float) -> SparseOccupancy:
+    """Inference-only sparse splat by the C++ kernel's two-pass ``sparse_forward`` (no dense grid)."""
+    dtype, device = sliced.means.dtype, sliced.means.device
+    if sliced.num_gaussians == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return SparseOccupancy(indices=empty.reshape(0, 5), labels=empty,
+                               probability=torch.zeros(0, dtype=dtype, device=device),
+                               centres=torch.zeros(0, 3, dtype=dtype, device=device))
+    ext = cpu_splat_extension()
+    b, t, q = sliced.batch_size, sliced.num_times, sliced.num_gaussians
+    mask = allowed if allowed is not None else torch.zeros(0, dtype=torch.bool)
+    # Σ⁻¹ by the dense path's own (elementwise, serial) ops, so that d² and the cut-off test are identical; the
+    # kernel checks and prepares the rest itself: no torch reductions or copies on the way.
+    indices, labels, occupancy, centres = ext.sparse_forward(
+        sliced.means.reshape(b * t, q, 3).contiguous(), sliced.covariances.contiguous(),
+        _symmetric_inverse_6(sliced.covariances).contiguous(),
+        sliced.opacity.reshape(b * t, q).contiguous(), sliced.class_probs.contiguous(), list(grid.origin),
+        float(grid.voxel_size), list(grid.shape), float(cutoff), OPACITY_EPS, float(min_probability),
+        INFERENCE_MIN_OPACITY, t, mask, *_axis_centres(grid, device, dtype))
+    return SparseOccupancy(indices=indices, labels=labels, probability=occupancy, centres=centres)
 
 
 def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_probability: float = 0.5,
@@ -347,30 +423,34 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
                  backend: Backend = "auto") -> SparseOccupancy:
     """Occupied voxels only: those with occupancy ≥ ``min_probability`` (and a label in ``classes`` if given).
 
+    Without gradients (grad mode off or no input requiring one) and with the C++ backend, this runs the
+    kernel's sparse pass (no dense grid, B·T slices in one call); its result equals the dense path's.
+
     Args:
         sliced: as for :func:`splat_to_voxels`.
         grid: the voxel grid.
-        min_probability: occupancy threshold in [0, 1].
+        min_probability: occupancy threshold in [0, 1] (0 keeps every voxel with occupancy > 0).
         classes: keep only voxels whose argmax label (0..16) is one of these; None keeps all.
         cutoff, backend: as for :func:`splat_to_voxels`.
 
     Returns:
-        SparseOccupancy with indices [N, 5] (b, t, i, j, k), labels [N], probability [N], centres [N, 3] m.
+        SparseOccupancy with indices [N, 5] (b, t, i, j, k) in row-major order, labels [N], probability [N],
+        centres [N, 3] m.
     """
     if not 0 <= min_probability <= 1:
         raise ValueError(f"min_probability must be in [0, 1], got {min_probability}")
+    allowed = _allowed_classes(classes, sliced.means.device)
+    if _use_cpp(sliced, backend) and not _needs_grad(sliced):
+        if not cutoff > 0:
+            raise ValueError(f"splat cutoff must be positive (in standard deviations), got {cutoff}")
+        return _splat_sparse_cpp(sliced, grid, min_probability, allowed, cutoff)
     probs = splat_to_voxels(sliced, grid, cutoff=cutoff, backend=backend)
     occupancy = 1 - probs[..., FREE]
     keep = occupancy >= min_probability
     if min_probability == 0:
         keep = keep & (occupancy > 0)
     labels_dense = probs[..., :NUM_SEMANTIC].argmax(-1)
-    if classes is not None:
-        allowed = torch.zeros(NUM_SEMANTIC, dtype=torch.bool, device=probs.device)
-        for c in classes:
-            if not 0 <= int(c) < NUM_SEMANTIC:
-                raise ValueError(f"splat_sparse classes must be in 0..{NUM_SEMANTIC - 1}, got {c}")
-            allowed[int(c)] = True
+    if allowed is not None:
         keep = keep & allowed[labels_dense]
     indices = keep.nonzero()
     centres = voxel_centres(grid, probs.device, probs.dtype)[indices[:, 2], indices[:, 3], indices[:, 4]]

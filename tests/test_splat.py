@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -11,10 +16,12 @@ from torch.testing import assert_close
 from gem_core.classes import FREE
 from gem_core.config import GridConfig
 from gem_core.gaussians import GaussianWorld, SlicedGaussians
-from gem_core.kernels import cpu_splat_extension
+from gem_core.kernels import cpu_splat_extension, library_path
+from gem_core.kernels.cpu_splat import _build_lock
 from gem_core.splat import splat_reference, splat_sparse, splat_to_voxels, voxel_centres
 
 F64 = torch.float64
+REPO_ROOT = Path(__file__).resolve().parents[1]
 SMALL_GRID = GridConfig(x_range=(-2.0, 2.0), y_range=(-1.6, 1.6), z_range=(-0.8, 1.2), voxel_size=0.4)  # 10x8x5
 TINY_GRID = GridConfig(x_range=(-0.6, 0.6), y_range=(-0.4, 0.4), z_range=(-0.4, 0.4), voxel_size=0.4)   # 3x2x2
 
@@ -184,3 +191,229 @@ def test_splat_sparse_matches_dense():
     only = splat_sparse(sliced, SMALL_GRID, min_probability=0.3, classes=[int(sparse.labels[0])])
     assert 0 < len(only.indices) <= len(sparse.indices)
     assert (only.labels == sparse.labels[0]).all()
+
+
+# --------------------------------------------------------------------------------------------------------
+# Inference-only sparse path (C++ two-pass kernel) against the dense paths and the reference
+# --------------------------------------------------------------------------------------------------------
+needs_cpp = pytest.mark.skipif(cpu_splat_extension() is None, reason="C++ splat kernel could not be built")
+
+
+def sparse_from_dense(probs: torch.Tensor, grid: GridConfig, min_probability: float, classes=None):
+    """The obvious dense-then-sparse: (indices [N, 5], labels [N], occupancy [N], centres [N, 3])."""
+    occupancy = 1 - probs[..., FREE]
+    labels = probs[..., :FREE].argmax(-1)
+    keep = (occupancy >= min_probability) & (occupancy > 0)
+    if classes is not None:
+        keep &= torch.isin(labels, torch.tensor(classes))
+    indices = keep.nonzero()
+    centres = voxel_centres(grid, dtype=probs.dtype)[indices[:, 2], indices[:, 3], indices[:, 4]]
+    return indices, labels[keep], occupancy[keep], centres
+
+
+def assert_same_sparse(got, expected, atol: float) -> None:
+    indices, labels, occupancy, centres = expected
+    assert torch.equal(got.indices, indices)
+    assert torch.equal(got.labels, labels)
+    assert_close(got.probability, occupancy, rtol=0, atol=atol)
+    assert_close(got.centres, centres, rtol=0, atol=0)
+
+
+@needs_cpp
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("b,t,q,seed", [(1, 1, 1, 0), (1, 6, 20, 1), (2, 3, 40, 2), (3, 2, 64, 3)])
+@pytest.mark.parametrize("min_probability", [0.0, 0.05, 0.5])
+def test_sparse_inference_matches_dense_cpp(dtype, b, t, q, seed, min_probability):
+    """No grad: the two-pass sparse kernel returns the dense C++ forward's voxels, labels and (bitwise) occupancy."""
+    world = make_world(b, q, SMALL_GRID, seed=seed, dtype=dtype, scale_range=(0.2, 1.5))
+    sliced = world.slice_at(times_for(b, t).to(dtype))
+    with torch.no_grad():
+        dense = splat_to_voxels(sliced, SMALL_GRID, backend="cpp")
+        sparse = splat_sparse(sliced, SMALL_GRID, min_probability=min_probability, backend="cpp")
+    expected = sparse_from_dense(dense, SMALL_GRID, min_probability)
+    assert_same_sparse(sparse, expected, atol=0)
+    assert len(sparse.indices) > 0 or q == 1
+    # ... and the differentiable C++ path (which keeps every Gaussian and the backward state) agrees exactly.
+    with torch.enable_grad():
+        graded = splat_to_voxels(sliced, SMALL_GRID, backend="cpp")
+    assert_close(graded, dense, rtol=0, atol=0)
+
+
+@needs_cpp
+@pytest.mark.parametrize("b,t,q,seed", [(1, 2, 9, 4), (2, 3, 30, 5)])
+def test_sparse_inference_matches_reference_and_torch(b, t, q, seed):
+    world = make_world(b, q, SMALL_GRID, seed=seed, scale_range=(0.2, 1.0))
+    sliced = world.slice_at(times_for(b, t))
+    with torch.inference_mode():
+        sparse = splat_sparse(sliced, SMALL_GRID, min_probability=0.2, cutoff=12.0, backend="auto")
+        via_torch = splat_sparse(sliced, SMALL_GRID, min_probability=0.2, cutoff=12.0, backend="torch")
+        reference = sparse_from_dense(splat_reference(sliced, SMALL_GRID), SMALL_GRID, 0.2)
+    assert len(reference[0]) > 0
+    assert_same_sparse(sparse, reference, atol=1e-9)
+    assert_same_sparse(sparse, (via_torch.indices, via_torch.labels, via_torch.probability, via_torch.centres),
+                       atol=1e-12)
+
+
+@needs_cpp
+def test_sparse_inference_classes_filter():
+    world = make_world(2, 40, SMALL_GRID, seed=8, scale_range=(0.3, 1.2))
+    sliced = world.slice_at(torch.tensor([[0.5, 1.0, 2.0], [0.0, 1.5, 3.0]], dtype=F64))
+    with torch.no_grad():
+        dense = splat_to_voxels(sliced, SMALL_GRID, backend="cpp")
+        everything = splat_sparse(sliced, SMALL_GRID, min_probability=0.1, backend="cpp")
+        common = torch.bincount(everything.labels).argsort(descending=True)[:2].tolist()
+        only = splat_sparse(sliced, SMALL_GRID, min_probability=0.1, classes=common, backend="cpp")
+    assert 0 < len(only.indices) < len(everything.indices)
+    assert_same_sparse(only, sparse_from_dense(dense, SMALL_GRID, 0.1, classes=common), atol=0)
+    with pytest.raises(ValueError, match="classes"):
+        splat_sparse(sliced, SMALL_GRID, classes=[17], backend="cpp")
+
+
+@needs_cpp
+def test_sparse_inference_edge_cases():
+    world = make_world(2, 0, SMALL_GRID)
+    with torch.no_grad():
+        empty = splat_sparse(world.slice_at(torch.tensor([[0.5, 1.0], [2.0, 3.0]], dtype=F64)), SMALL_GRID,
+                             min_probability=0.0, backend="cpp")
+    assert empty.indices.shape == (0, 5) and empty.centres.shape == (0, 3) and len(empty.labels) == 0
+    sliced = make_world(1, 12, SMALL_GRID, seed=3).slice_at(0.5)
+    with torch.no_grad():
+        nothing = splat_sparse(sliced, SMALL_GRID, min_probability=1.0, backend="cpp")
+        dense = splat_to_voxels(sliced, SMALL_GRID, backend="cpp")
+    assert len(nothing.indices) == int((dense[..., FREE] == 0).sum())
+
+
+@needs_cpp
+def test_sparse_keeps_gradients_when_needed():
+    """With inputs requiring grad (and grad mode on) splat_sparse stays differentiable (the dense path)."""
+    world = make_world(1, 10, SMALL_GRID, seed=2)
+    world.opacity.requires_grad_(True)
+    occ = splat_sparse(world.slice_at(0.5), SMALL_GRID, min_probability=0.1, backend="cpp")
+    assert occ.probability.requires_grad and len(occ.probability) > 0
+    occ.probability.sum().backward()
+    assert world.opacity.grad is not None and world.opacity.grad.abs().sum() > 0
+    with torch.no_grad():
+        fast = splat_sparse(world.slice_at(0.5), SMALL_GRID, min_probability=0.1, backend="cpp")
+    assert_same_sparse(fast, (occ.indices, occ.labels, occ.probability.detach(), occ.centres), atol=0)
+
+
+@needs_cpp
+def test_inference_skips_only_negligible_gaussians():
+    """Gaussians with o·w(t) <= INFERENCE_MIN_OPACITY are skipped without grad; they change nothing visible."""
+    from gem_core.splat import INFERENCE_MIN_OPACITY
+
+    world = make_world(1, 20, SMALL_GRID, seed=12)
+    sliced = world.slice_at(0.5)
+    opacity = sliced.opacity.clone()
+    opacity[..., ::2] = INFERENCE_MIN_OPACITY / 10
+    faint = SlicedGaussians(sliced.means, sliced.covariances, opacity, sliced.class_probs, sliced.times)
+    with torch.no_grad():
+        skipped = splat_to_voxels(faint, SMALL_GRID, backend="cpp")
+    kept = splat_to_voxels(faint, SMALL_GRID, backend="torch")
+    assert (skipped - kept).abs().max() < 1e-6
+
+
+# --------------------------------------------------------------------------------------------------------
+# Kernel loading for processes that must not compile, and stale build locks
+# --------------------------------------------------------------------------------------------------------
+def _run_python(code: str, **env: str) -> subprocess.CompletedProcess:
+    """Run ``code`` in a fresh interpreter (the kernel module is cached per process)."""
+    full_env = {k: v for k, v in os.environ.items() if k != "GEM_SPLAT_NO_COMPILE"} | env
+    return subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=full_env, capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_load_without_build_falls_back_with_one_warning(tmp_path):
+    """No prebuilt library and no compiling allowed: None, one warning naming `make setup`, torch splat works."""
+    code = f"""
+import warnings, torch
+from pathlib import Path
+from gem_core.kernels import cpu_splat
+cpu_splat._REPO_ROOT = Path({str(tmp_path)!r})            # an empty tree: nothing built there
+from gem_core.splat import splat_sparse, splat_to_voxels
+from gem_core.config import GridConfig
+from gem_core.gaussians import GaussianWorld
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    assert cpu_splat.load(build_if_missing=False) is None
+    assert cpu_splat.cpu_splat_extension() is None        # not retried, no second warning
+    grid = GridConfig(x_range=(-2.0, 2.0), y_range=(-1.6, 1.6), z_range=(-0.8, 1.2), voxel_size=0.4)
+    one = lambda *s: torch.ones(1, 1, *s)
+    world = GaussianWorld(means=one(3) * 0.2, t_anchor=one(), vel_ego=one(3) * 0, vel_dyn=one(3) * 0,
+                          alpha=one() * 0.5, scales=one(3), quats=torch.tensor([[[1.0, 0, 0, 0]]]),
+                          sigma_t=one(), opacity=one() * 0.9, logits=one(18))
+    with torch.inference_mode():
+        occ = splat_sparse(world.slice_at(0.0), grid, min_probability=0.1)   # auto -> torch
+    assert len(occ.indices) > 0
+messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+assert len(messages) == 1, messages
+assert "make setup" in messages[0] and "gem_core.kernels.build" in messages[0], messages[0]
+assert not any(Path({str(tmp_path)!r}).rglob("*.so")), "compiled although told not to"
+print("ok")
+"""
+    result = _run_python(code)
+    assert result.returncode == 0 and "ok" in result.stdout, result.stderr
+
+
+def test_no_compile_env_uses_prebuilt_library():
+    if not library_path().exists():
+        pytest.skip("the kernel is not prebuilt here")
+    code = """
+import warnings
+warnings.simplefilter("error")
+from gem_core.kernels import cpu_splat_extension, NO_COMPILE_ENV
+import os
+assert os.environ[NO_COMPILE_ENV] == "1"
+module = cpu_splat_extension()
+assert module is not None and hasattr(module, "sparse_forward")
+print("ok")
+"""
+    result = _run_python(code, GEM_SPLAT_NO_COMPILE="1")
+    assert result.returncode == 0 and "ok" in result.stdout, result.stderr
+
+
+def test_stale_torch_build_lock_is_removed(tmp_path):
+    """A FileBaton ``lock`` left by a killed compile does not block: it is removed under our flock."""
+    (tmp_path / "lock").write_text("")
+    with pytest.warns(RuntimeWarning, match="stale build lock"):
+        with _build_lock(tmp_path):
+            assert not (tmp_path / "lock").exists()
+    with _build_lock(tmp_path):  # no lock left behind, and no warning
+        pass
+
+
+def test_live_build_lock_waits_then_fails_clearly(tmp_path):
+    """A compile in progress (its holder alive) is waited for, up to a limit, with an error naming the lock."""
+    with open(tmp_path / "build.flock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(RuntimeError, match="build.flock"):
+            with _build_lock(tmp_path, wait_s=0.3):
+                pass
+    # The holder is gone (lock released): the next build proceeds at once.
+    with _build_lock(tmp_path, wait_s=0.3):
+        pass
+
+
+@needs_cpp
+def test_sparse_inference_bad_inputs_raise():
+    sliced = make_world(1, 4, SMALL_GRID).slice_at(torch.tensor([[0.5, 1.0]], dtype=F64))
+    bad_means = sliced.means.clone()
+    bad_means[0, 1, 2, 0] = float("inf")
+    flat = sliced.covariances.clone()
+    flat[0, 1] = torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=F64))
+    bad_probs = sliced.class_probs.clone()
+    bad_probs[0, 3, 5] = float("nan")
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="means"):
+            splat_sparse(SlicedGaussians(bad_means, sliced.covariances, sliced.opacity, sliced.class_probs,
+                                         sliced.times), SMALL_GRID, backend="cpp")
+        with pytest.raises(ValueError, match="positive definite"):
+            splat_sparse(SlicedGaussians(sliced.means, flat, sliced.opacity, sliced.class_probs, sliced.times),
+                         SMALL_GRID, backend="cpp")
+        with pytest.raises(ValueError, match="class_probs"):
+            splat_sparse(SlicedGaussians(sliced.means, sliced.covariances, sliced.opacity, bad_probs, sliced.times),
+                         SMALL_GRID, backend="cpp")
+        with pytest.raises(ValueError, match="cutoff"):
+            splat_sparse(sliced, SMALL_GRID, cutoff=-1.0, backend="cpp")
+        with pytest.raises(ValueError, match="min_probability"):
+            splat_sparse(sliced, SMALL_GRID, min_probability=1.5, backend="cpp")

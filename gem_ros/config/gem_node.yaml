@@ -1,3 +1,104 @@
 # Default parameters of gem_node (ros2 run gem_ros gem_node --ros-args --params-file <this file>).
+# The same values as the declarations in gem_ros/params.py (tests/test_node_params.py checks it).
 gem_node:
-  ros__parameters: {}
+  ros__parameters:
+    # Camera image topics, one per camera in the model's camera order (front, front_right, front_left,
+    # back, back_left, back_right). CompressedImage or Image per image_transport.
+    camera_topics:
+      - /cam_front/image_raw/compressed
+      - /cam_front_right/image_raw/compressed
+      - /cam_front_left/image_raw/compressed
+      - /cam_back/image_raw/compressed
+      - /cam_back_left/image_raw/compressed
+      - /cam_back_right/image_raw/compressed
+    # sensor_msgs/CameraInfo topics, same order as camera_topics (K of the source image).
+    camera_info_topics:
+      - /cam_front/camera_info
+      - /cam_front_right/camera_info
+      - /cam_front_left/camera_info
+      - /cam_back/camera_info
+      - /cam_back_left/camera_info
+      - /cam_back_right/camera_info
+    # TF frame ids of the cameras (optical frames), same order as camera_topics; looked up on /tf_static
+    # as base_frame -> camera frame.
+    camera_frames:
+      - cam_front
+      - cam_front_right
+      - cam_front_left
+      - cam_back
+      - cam_back_left
+      - cam_back_right
+    # Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, qz, qw) in
+    # camera order; replaced per camera by /tf_static when it arrives.
+    camera_extrinsics: [
+      1.700000, 0.020000, 1.510000, -0.500000, 0.500000, -0.500000, 0.500000,
+      1.550000, -0.490000, 1.500000, -0.212631, 0.674380, -0.674380, 0.212631,
+      1.520000, 0.490000, 1.510000, -0.674380, 0.212631, -0.212631, 0.674380,
+      0.030000, 0.000000, 1.570000, -0.500000, -0.500000, 0.500000, 0.500000,
+      1.040000, 0.480000, 1.560000, -0.696364, -0.122788, 0.122788, 0.696364,
+      1.040000, -0.480000, 1.560000, -0.122788, -0.696364, 0.696364, 0.122788
+    ]
+    # 'compressed' (sensor_msgs/CompressedImage, JPEG/PNG) or 'raw' (sensor_msgs/Image: rgb8, bgr8, rgba8,
+    # bgra8, mono8).
+    image_transport: compressed
+    # nav_msgs/Odometry topic: pose of base_frame in the odom frame.
+    odom_topic: /odom
+    # s: the odometry sample nearest to a frame's stamp must be at most this far away.
+    odom_tolerance: 0.25
+    # GEM checkpoint (.pt from gem-train). Empty = randomly initialised model (outputs are meaningless; a
+    # warning is logged).
+    checkpoint: ''
+    # Model configuration preset: PAPER, SMALL, GAUSSIANS_6400, GAUSSIANS_12800, UNIFIED_VELOCITY,
+    # FULL_4D.
+    preset: SMALL
+    # Override of the preset's number of Gaussians Q (0 = preset value).
+    model_num_gaussians: 0
+    # Override of the preset's network input size [H, W] pixels ([0, 0] = preset).
+    model_image_size: [0, 0]
+    # Torch device: 'cpu' or 'cuda' (optionally 'cuda:N').
+    device: cpu
+    # gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), 'cpp' or 'torch'.
+    # The kernel is compiled (once) at start-up.
+    splat_backend: auto
+    # Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, z_max,
+    # voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A smaller or coarser grid
+    # makes splatting cheaper.
+    output_grid: [0.0]
+    # torch.set_num_threads for CPU inference (0 = torch's default).
+    num_threads: 0
+    # s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside (0, model
+    # horizon].
+    horizons: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    # 'keyframe': run on each synchronised keyframe (keyframe_rate, on the camera stamps); 'fixed_rate':
+    # run at inference_rate Hz (wall clock) on the newest synchronised frame.
+    inference_trigger: keyframe
+    # Hz of keyframes on the camera stamps (the model's history spacing is 1 / frame_dt).
+    keyframe_rate: 2.0
+    # Hz of the wall-clock timer when inference_trigger is 'fixed_rate'.
+    inference_rate: 2.0
+    # Ego frame id: output clouds, plan and markers are in it.
+    base_frame: base_link
+    # Frame id of the odometry pose (informational).
+    odom_frame: odom
+    # s: the 6 camera stamps of a synchronised frame span at most this.
+    sync_tolerance: 0.05
+    # s of history kept (frames older than newest - history_length are dropped); must cover the model's
+    # (num_history - 1) * frame_dt.
+    history_length: 2.0
+    # s: a history frame may be this far from its ideal time newest - k * frame_dt.
+    history_tolerance: 0.1
+    # Occupancy probability threshold of the published clouds and the default of the query service.
+    min_probability: 0.5
+    # Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference.
+    publish_gaussians: true
+    # Publish ~/gaussian_markers (visualization_msgs/MarkerArray).
+    publish_markers: true
+    # Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each).
+    max_markers: 500
+    # s (wall clock) without a message before a camera is reported stale.
+    camera_timeout: 1.0
+    # s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the
+    # history is reset.
+    time_jump_threshold: 1.0
+    # s between /diagnostics messages.
+    diagnostics_period: 1.0

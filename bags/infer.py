@@ -1,0 +1,369 @@
+"""gem-bag-infer: run GEM over a bag offline (no DDS) and write its forecasts to an output bag.
+
+Reads the cameras (compressed or raw), camera_info, /tf_static and /odom of a converted bag, forms
+synchronised 6-camera frames (:class:`bags.sync.KeyframeSynchroniser`), keeps 2 s of history
+(:class:`bags.sync.FrameHistory`) and, every ``frame_dt`` once the history is full, runs GEM and writes,
+stamped at the observation (the newest camera stamp of the frame), frame base_link:
+  * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels);
+  * ``/gem/plan``: nav_msgs/Path of the planned waypoints (pose k stamped at observation + k·dt);
+  * ``/gem/gaussians``: gem_msgs/GaussianWorld.
+When the bag holds ``/occ3d/ground_truth`` the forecasts at 0.5 ... 3 s are scored against the GT of
+the keyframes that follow (nearest stamp within 0.1 s) and gem-eval's tables are printed. Predicted
+labels for scoring are those of :func:`gem_core.splat.splat_sparse` at occupancy >= 0.5 (else free).
+
+Example:
+    gem-bag-infer bags_out/scene-0061 --out forecasts --checkpoint runs/small/best.pt --preset SMALL
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from rosbags.highlevel import AnyReader
+from tqdm import tqdm
+
+from bags import messages as m
+from bags.bag_writer import AtomicBagWriter
+from bags.sync import FrameHistory, KeyframeSynchroniser, SyncedFrame
+from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
+                         ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
+                         occupancy_topic, raw_image_topic)
+from bags.typestore import bag_typestore
+from gem_core.classes import CLASS_NAMES, FREE
+from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
+from gem_core.data.images import ImageConfig, resize_crop_for
+from gem_core.data.nuscenes import pose_matrix
+from gem_core.metrics import OccupancyMetrics, PlanningMetrics
+
+EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
+GT_MATCH_NS = 100_000_000
+
+
+class BagInputError(ValueError):
+    """The bag lacks what inference needs; the message names the topic."""
+
+
+# ------------------------------------------------------------------------------------ bag contents
+@dataclass
+class BagContext:
+    """The small, non-image content of a bag, read in a first pass."""
+
+    cam_to_ego: dict[str, np.ndarray]        # channel -> [4, 4] camera -> base_link
+    intrinsics: dict[str, np.ndarray]        # channel -> [3, 3] pixels (latest CameraInfo)
+    odom_stamps: np.ndarray                  # [P] int64 ns
+    odom_poses: np.ndarray                   # [P, 4, 4] base_link -> odom
+    odom_twist: np.ndarray                   # [P, 6] (vx, vy, vz, wx, wy, wz) body frame
+    gt: dict[int, tuple[np.ndarray, np.ndarray]]  # stamp ns -> (semantics [X, Y, Z] uint8, mask bool)
+
+    def pose_at(self, ns: int) -> np.ndarray:
+        """[4, 4] base_link -> odom of the odometry sample nearest to ``ns``."""
+        return self.odom_poses[self._nearest(ns)]
+
+    def twist_at(self, ns: int) -> np.ndarray:
+        return self.odom_twist[self._nearest(ns)]
+
+    def _nearest(self, ns: int) -> int:
+        i = int(np.searchsorted(self.odom_stamps, ns))
+        cands = [j for j in (i - 1, i) if 0 <= j < len(self.odom_stamps)]
+        return min(cands, key=lambda j: abs(int(self.odom_stamps[j]) - ns))
+
+
+def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """Dense (semantics [X, Y, Z] uint8, camera mask [X, Y, Z] bool) from an /occ3d/ground_truth cloud.
+
+    Voxels not in the cloud are free and not camera-visible (the converter lists every occupied voxel
+    and every camera-visible one).
+    """
+    sem = np.full(grid.shape, FREE, np.uint8)
+    mask = np.zeros(grid.shape, bool)
+    origin = np.array(grid.origin)
+    xyz = np.stack([points["x"], points["y"], points["z"]], 1).astype(np.float64)
+    idx = np.floor((xyz - origin) / grid.voxel_size).astype(np.int64)
+    inside = ((idx >= 0) & (idx < np.array(grid.shape))).all(1)
+    i, j, k = idx[inside].T
+    sem[i, j, k] = points["label"][inside]
+    mask[i, j, k] = points["visible"][inside].astype(bool)
+    return sem, mask
+
+
+def read_context(reader: AnyReader) -> BagContext:
+    """First pass over the small topics.
+
+    Raises:
+        BagInputError: no /tf_static entry or CameraInfo for a camera, or no /odom.
+    """
+    topics = {c.topic: c for c in reader.connections}
+    wanted = [topics[t] for t in [TF_STATIC_TOPIC, ODOM_TOPIC, OCC3D_GT_TOPIC] + [camera_info_topic(c)
+                                                                               for c in CAMERA_CHANNELS]
+              if t in topics]
+    cam_to_ego: dict[str, np.ndarray] = {}
+    intrinsics: dict[str, np.ndarray] = {}
+    stamps, poses, twists, gt = [], [], [], {}
+    for conn, ts, raw in reader.messages(connections=wanted):
+        msg = reader.deserialize(raw, conn.msgtype)
+        if conn.topic == TF_STATIC_TOPIC:
+            for tf in msg.transforms:
+                if tf.header.frame_id == BASE_FRAME:
+                    cam_to_ego[tf.child_frame_id] = m.transform_to_matrix(tf)
+        elif conn.topic == ODOM_TOPIC:
+            t, q = m.odometry_pose(msg)
+            stamps.append(m.stamp_to_ns(msg.header.stamp))
+            poses.append(pose_matrix(t, q))
+            lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
+            twists.append([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z])
+        elif conn.topic == OCC3D_GT_TOPIC:
+            gt[m.stamp_to_ns(msg.header.stamp)] = dense_ground_truth(m.parse_pointcloud2(msg))
+        else:
+            channel = conn.topic.split("/")[1].upper()
+            intrinsics[channel] = m.camera_info_matrix(msg)
+    missing_tf = [c for c in CAMERA_CHANNELS if frame_id(c) not in cam_to_ego]
+    if missing_tf:
+        raise BagInputError(f"{TF_STATIC_TOPIC} has no base_link -> {[frame_id(c) for c in missing_tf]} transform")
+    missing_k = [c for c in CAMERA_CHANNELS if c not in intrinsics]
+    if missing_k:
+        raise BagInputError(f"bag has no CameraInfo on {[camera_info_topic(c) for c in missing_k]}")
+    if not stamps:
+        raise BagInputError(f"bag has no {ODOM_TOPIC} messages (needed for the ego motion)")
+    order = np.argsort(stamps, kind="stable")
+    return BagContext({c: cam_to_ego[frame_id(c)] for c in CAMERA_CHANNELS}, intrinsics,
+                      np.asarray(stamps, np.int64)[order], np.stack(poses)[order], np.asarray(twists)[order], gt)
+
+
+def image_topics(reader: AnyReader) -> dict[str, str]:
+    """topic -> channel of the camera image topics (compressed preferred over raw)."""
+    topics = {c.topic for c in reader.connections}
+    out = {}
+    for ch in CAMERA_CHANNELS:
+        for t in (compressed_image_topic(ch), raw_image_topic(ch)):
+            if t in topics:
+                out[t] = ch
+                break
+        else:
+            raise BagInputError(f"bag has no image topic for {ch} ({compressed_image_topic(ch)} or {raw_image_topic(ch)})")
+    return out
+
+
+# ---------------------------------------------------------------------------------- model input
+def history_input(frames: Sequence[SyncedFrame], ctx: BagContext, cfg: ModelConfig) -> Any:
+    """The GEMInput (B = 1) of T synchronised frames (oldest first); payloads are image messages."""
+    from gem_core.model import GEMInput
+
+    image_cfg = ImageConfig(image_size=cfg.image_size)
+    now = frames[-1].stamp_ns
+    t_now_inv = np.linalg.inv(ctx.pose_at(now))
+    images, ks, cams, ego_to_current, times, history = [], [], [], [], [], []
+    for f in frames:
+        frame_imgs, frame_ks, frame_cams = [], [], []
+        for ch in CAMERA_CHANNELS:
+            bgr = m.image_to_bgr(f.payloads[ch])
+            tf = resize_crop_for(bgr.shape[:2], image_cfg)
+            sh, sw = tf.scaled_size
+            bgr = cv2.resize(bgr, (sw, sh), interpolation=cv2.INTER_AREA if sh < bgr.shape[0] else cv2.INTER_LINEAR)
+            oh, ow = tf.out_size
+            rgb = cv2.cvtColor(bgr[tf.top:tf.top + oh, tf.left:tf.left + ow], cv2.COLOR_BGR2RGB)
+            frame_imgs.append(rgb.transpose(2, 0, 1).astype(np.float32) / 255.0)
+            frame_ks.append(tf.adjust_intrinsics(ctx.intrinsics[ch]))
+            frame_cams.append(ctx.cam_to_ego[ch])
+        images.append(frame_imgs)
+        ks.append(frame_ks)
+        cams.append(frame_cams)
+        rel = t_now_inv @ ctx.pose_at(f.stamp_ns)
+        ego_to_current.append(rel)
+        times.append((f.stamp_ns - now) * 1e-9)
+        history.append([rel[0, 3], rel[1, 3], np.arctan2(rel[1, 0], rel[0, 0])])
+    twist_now = ctx.twist_at(now)
+    dt = cfg.frame_dt
+    twist_prev = ctx.twist_at(now - int(dt * 1e9))
+    accel = (twist_now[:2] - twist_prev[:2]) / dt
+    ego_state = [twist_now[0], twist_now[1], accel[0], accel[1], twist_now[5]]
+
+    def tensor(x: Any) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), dtype=torch.float32)[None]
+
+    return GEMInput(images=tensor(images), intrinsics=tensor(ks), cam_to_ego=tensor(cams),
+                    ego_to_current=tensor(ego_to_current), frame_times=tensor(times), ego_state=tensor(ego_state),
+                    ego_history=tensor(history))
+
+
+def world_arrays(world: Any) -> dict[str, np.ndarray]:
+    """The arrays of batch item 0 of a GaussianWorld, for :func:`bags.messages.gaussian_world`."""
+    def a(t: torch.Tensor) -> np.ndarray:
+        return t[0].detach().cpu().numpy()
+
+    return {"means": a(world.means), "t_anchor": a(world.t_anchor), "vel_ego": a(world.vel_ego),
+            "vel_dyn": a(world.vel_dyn), "alpha": a(world.alpha), "scales": a(world.scales),
+            "rotations": a(world.quats), "sigma_t": a(world.sigma_t), "opacity": a(world.opacity),
+            "class_probs": a(world.class_probs)}
+
+
+# --------------------------------------------------------------------------------------- running
+@dataclass(frozen=True)
+class InferOptions:
+    """Attributes: horizons (s), min_probability (occupancy threshold), device, max_inferences (0 = all)."""
+
+    horizons: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    min_probability: float = 0.5
+    device: str = "cpu"
+    max_inferences: int = 0
+    progress: bool = True
+
+
+def future_ground_truth(ctx: BagContext, now: int, dt: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """GT (semantics, mask) of the keyframes at now + k·dt, k = 1 ... 6 (None where there is none)."""
+    if not ctx.gt:
+        return [None] * EVAL_STEPS
+    stamps = np.array(sorted(ctx.gt), dtype=np.int64)
+    out = []
+    for k in range(1, EVAL_STEPS + 1):
+        target = now + int(round(k * dt * 1e9))
+        j = int(np.argmin(np.abs(stamps - target)))
+        out.append(ctx.gt[int(stamps[j])] if abs(int(stamps[j]) - target) <= GT_MATCH_NS else None)
+    return out
+
+
+def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelConfig, opts: InferOptions,
+                  overwrite: bool = False) -> tuple[Path, int, dict[str, Any] | None]:
+    """Run GEM over ``bag``, write ``out_dir/<bag name>_gem``; returns (path, inferences, eval report dict)."""
+    from gem_core.evaluate import EvalReport
+    from gem_core.splat import splat_sparse
+
+    grid = OCC3D_GRID
+    occ_metrics = OccupancyMetrics(EVAL_STEPS)
+    plan_metrics = PlanningMetrics(cfg.num_waypoints)
+    scored = 0
+    count = 0
+    with AnyReader([bag], default_typestore=bag_typestore()) as reader:
+        ctx = read_context(reader)
+        cams = image_topics(reader)
+        sync = KeyframeSynchroniser(CAMERA_CHANNELS)
+        history = FrameHistory(cfg.num_history, cfg.frame_dt, tolerance=0.1)
+        conns = [c for c in reader.connections if c.topic in cams]
+        last_ns: int | None = None
+        eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
+        times = list(opts.horizons) + eval_times
+        with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
+            writer.set_custom_data("gem.source_bag", str(bag))
+            total = sum(c.msgcount for c in conns)
+            for conn, ts, raw in tqdm(reader.messages(connections=conns), total=total, unit="msg",
+                                      disable=not opts.progress, desc=bag.name):
+                frame = sync.add(cams[conn.topic], ts, reader.deserialize(raw, conn.msgtype))
+                if frame is None:
+                    continue
+                history.push(frame)
+                if last_ns is not None and frame.stamp_ns - last_ns < cfg.frame_dt * 1e9 - history.tolerance_ns:
+                    continue
+                frames = history.select()
+                if frames is None:
+                    continue
+                last_ns = now = frame.stamp_ns
+                inp = history_input(frames, ctx, cfg).to(opts.device)
+                with torch.no_grad():
+                    out = model(inp)
+                    sliced = out.world.slice_at(torch.tensor([times], dtype=torch.float32, device=opts.device))
+                    sparse = splat_sparse(sliced, grid, min_probability=opts.min_probability)
+                t_idx = sparse.indices[:, 1].cpu().numpy()
+                centres = sparse.centres.cpu().numpy()
+                labels = sparse.labels.cpu().numpy()
+                prob = sparse.probability.cpu().numpy()
+                for h, horizon in enumerate(opts.horizons):
+                    sel = t_idx == h
+                    pts = m.occupancy_points(centres[sel], labels[sel], probability=prob[sel])
+                    writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
+                waypoints = out.waypoints[0].detach().cpu().numpy()
+                dt_ns = int(round(cfg.frame_dt * 1e9))
+                writer.write(GEM_PLAN_TOPIC, now, m.path(now, BASE_FRAME, waypoints,
+                                                         stamps_ns=[now + (k + 1) * dt_ns for k in range(len(waypoints))]))
+                writer.write(GEM_GAUSSIANS_TOPIC, now, m.gaussian_world(now, BASE_FRAME, world_arrays(out.world),
+                                                                        cfg.horizon, CLASS_NAMES))
+                gts = future_ground_truth(ctx, now, cfg.frame_dt)
+                if any(g is not None for g in gts):
+                    scored += 1
+                    idx = sparse.indices.cpu().numpy()
+                    for k, g in enumerate(gts):
+                        if g is None:
+                            continue
+                        pred = np.full(grid.shape, FREE, np.int64)
+                        sel = t_idx == len(opts.horizons) + k
+                        pred[idx[sel, 2], idx[sel, 3], idx[sel, 4]] = labels[sel]
+                        occ_metrics.update(torch.from_numpy(pred), torch.from_numpy(g[0].astype(np.int64)),
+                                           torch.from_numpy(g[1]), step=k)
+                    inv_now = np.linalg.inv(ctx.pose_at(now))
+                    gt_wp = np.array([(inv_now @ ctx.pose_at(now + (k + 1) * dt_ns))[:2, 3]
+                                      for k in range(cfg.num_waypoints)])
+                    valid = torch.tensor([[now + (k + 1) * dt_ns <= ctx.odom_stamps[-1]
+                                           for k in range(cfg.num_waypoints)]])
+                    plan_metrics.update(out.waypoints[:, :, :2].cpu().double(), torch.from_numpy(gt_wp)[None],
+                                        valid=valid)
+                count += 1
+                if opts.max_inferences and count >= opts.max_inferences:
+                    break
+    report = None
+    if scored:
+        report = EvalReport(occ_metrics, plan_metrics, scored, True, "GEM (bag)").to_dict()
+    return out_dir / f"{bag.name}_gem", count, report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gem-bag-infer", description=__doc__.split("\n\n")[0])
+    p.add_argument("bag", type=Path, help="converted rosbag2 folder")
+    p.add_argument("--out", type=Path, required=True, help="folder for the output bag <bag name>_gem")
+    p.add_argument("--checkpoint", type=Path, help="GEM checkpoint; without one a randomly initialised model runs "
+                                                   "(pipeline check only)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="SMALL", help="model preset (default %(default)s)")
+    p.add_argument("--horizons", type=float, nargs="+", default=[0.5, 1.0, 1.5, 2.0, 2.5, 3.0], metavar="S",
+                   help="forecast times to publish, s")
+    p.add_argument("--min-probability", type=float, default=0.5, help="occupancy threshold of the clouds")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--max-inferences", type=int, default=0, help="stop after N forecasts (0 = all)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    cfg = PRESETS[args.preset]
+    bad = [h for h in args.horizons if not 0 <= h <= cfg.horizon]
+    if bad:
+        print(f"gem-bag-infer: error: horizons {bad} outside [0, {cfg.horizon}] s", file=sys.stderr)
+        return 2
+    if not (args.bag / "metadata.yaml").is_file():
+        print(f"gem-bag-infer: error: {args.bag} is not a rosbag2 folder (no metadata.yaml)", file=sys.stderr)
+        return 1
+    try:
+        if args.checkpoint is not None:
+            from gem_core.checkpoint import load_model
+
+            model, cfg = load_model(args.checkpoint, expected_cfg=cfg, device=args.device)
+        else:
+            from gem_core.model import GEM
+
+            warnings.warn("no --checkpoint: running a randomly initialised GEM (the forecasts are meaningless)",
+                          stacklevel=1)
+            torch.manual_seed(0)
+            model = GEM(cfg).to(args.device).eval()
+        opts = InferOptions(tuple(args.horizons), args.min_probability, args.device, args.max_inferences,
+                            not args.quiet)
+        path, count, report = run_inference(args.bag, args.out, model, cfg, opts, args.overwrite)
+    except (BagInputError, FileExistsError, FileNotFoundError, ValueError) as exc:
+        print(f"gem-bag-infer: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"{path}: {count} forecasts")
+    if report is not None:
+        from gem_core.evaluate import format_tables
+
+        print(format_tables(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""Benchmark of the live gem_node: end-to-end latency, query-service latency and memory over a looped replay.
+
+Starts ``python -m gem_ros.node`` on a private graph, loops synthetic keyframes (six JPEG cameras +
+odometry, stamps 0.5 s apart, looping back in time every ``--loop`` seconds like a looped bag) for
+``--duration`` seconds, and measures:
+
+- end-to-end latency: wall time from publishing the newest camera message of a keyframe to receiving
+  the last of its occupancy clouds (all horizons);
+- service latency of ``~/query_occupancy`` at a random t in (0, 3] s;
+- the node's VmRSS, first (after warm-up) and last sample, and the growth in percent.
+
+Usage: ``python -m bench.node [--duration 600] [--preset SMALL] [--json]``; --json prints one object per
+line (one per report interval, then a summary with "final": true).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import statistics
+import time
+
+from gem_msgs.srv import QueryOccupancy
+from sensor_msgs.msg import PointCloud2
+
+from gem_ros.harness import GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
+
+NS = 1_000_000_000
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=600.0, help="seconds of looped replay (default 600)")
+    ap.add_argument("--preset", default="SMALL")
+    ap.add_argument("--num-gaussians", type=int, default=0, help="override Q (0 = preset)")
+    ap.add_argument("--image", type=int, nargs=2, default=(0, 0), metavar=("H", "W"), help="network input (0 0 = preset)")
+    ap.add_argument("--source", type=int, nargs=2, default=(450, 800), metavar=("H", "W"), help="camera image size")
+    ap.add_argument("--rate", type=float, default=2.0, help="keyframes per second of wall time")
+    ap.add_argument("--loop", type=float, default=20.0, help="s of stamps before looping back (bag length)")
+    ap.add_argument("--splat-backend", default="auto")
+    ap.add_argument("--interval", type=float, default=30.0, help="s between reports")
+    ap.add_argument("--json", action="store_true", help="one JSON object per line")
+    args = ap.parse_args(argv)
+
+    ros_args = ["-p", f"preset:={args.preset}", "-p", f"splat_backend:={args.splat_backend}",
+                "-p", f"model_num_gaussians:={args.num_gaussians}", "-p", f"model_image_size:=[{args.image[0]}, {args.image[1]}]"]
+    domain = private_domain_id()
+    horizons = [f"/gem_node/occupancy/t{ms:04d}ms" for ms in (500, 1000, 1500, 2000, 2500, 3000)]
+    rig = SyntheticCameras(width=args.source[1], height=args.source[0])
+    rng = random.Random(0)
+
+    def report(obj: dict) -> None:
+        print(json.dumps(obj) if args.json else "  ".join(f"{k}={v}" for k, v in obj.items()), flush=True)
+
+    with NodeProcess(domain, ros_args) as node, GraphProbe(domain, "gem_bench") as probe:
+        for topic in horizons:
+            probe.subscribe(PointCloud2, topic, depth=10)
+        if not probe.wait_for_inputs_matched(120.0):
+            raise SystemExit(f"gem_node did not come up:\n{node.output()}")
+        sent: dict[int, float] = {}       # observation stamp -> wall time its last camera message was sent
+        e2e: list[float] = []
+        service: list[float] = []
+        rss: list[tuple[float, int]] = []
+        start = time.monotonic()
+        next_report = start + args.interval
+        loop_frames = max(1, int(args.loop * 2))
+        k = 0
+        seen: set[int] = set()
+        while time.monotonic() - start < args.duration:
+            stamp = 1_000 * NS + (k % loop_frames) * NS // 2
+            probe.publish_frame(rig, stamp)
+            sent[stamp] = time.monotonic()
+            k += 1
+            tick = time.monotonic() + 1.0 / args.rate
+            # Latency of every observation whose clouds have all arrived.
+            with probe._cv:
+                per_topic = [{(m.header.stamp.sec * NS + m.header.stamp.nanosec): a
+                              for m, a in zip(probe.received[t], probe.arrival[t])} for t in horizons]
+                for t in horizons:
+                    probe.received[t].clear()
+                    probe.arrival[t].clear()
+            for obs in set(per_topic[0]).intersection(*per_topic[1:]):
+                if obs in sent and obs not in seen:
+                    e2e.append(max(d[obs] for d in per_topic) - sent[obs])
+                    seen.add(obs)
+            if len(seen) > 1000:
+                seen.clear()
+            sent = {s: w for s, w in sent.items() if time.monotonic() - w < 30.0}
+            if k % 4 == 0 and e2e:
+                t0 = time.monotonic()
+                resp = probe.call(QueryOccupancy, "/gem_node/query_occupancy",
+                                  QueryOccupancy.Request(time_from_observation=rng.uniform(0.05, 3.0)), timeout=30.0)
+                if resp.success:
+                    service.append(time.monotonic() - t0)
+            r = node.rss_kib()
+            if r is not None and time.monotonic() - start > min(30.0, args.duration / 4):
+                rss.append((time.monotonic() - start, r))
+            if time.monotonic() >= next_report:
+                next_report += args.interval
+                report({"elapsed_s": round(time.monotonic() - start, 1), "keyframes_sent": k,
+                        "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1),
+                        "rss_mib": round((rss[-1][1] if rss else 0) / 1024, 1)})
+            time.sleep(max(0.0, tick - time.monotonic()))
+        growth = 100.0 * (rss[-1][1] - rss[0][1]) / rss[0][1] if len(rss) >= 2 else float("nan")
+        report({"final": True, "preset": args.preset, "duration_s": args.duration, "keyframes_sent": k,
+                "forecasts_measured": len(e2e),
+                "e2e_ms_mean": round(statistics.fmean(e2e) * 1e3, 1) if e2e else None,
+                "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "e2e_ms_p95": round(_pct(e2e, 0.95) * 1e3, 1),
+                "service_calls": len(service),
+                "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1), "service_ms_p95": round(_pct(service, 0.95) * 1e3, 1),
+                "rss_first_mib": round(rss[0][1] / 1024, 1) if rss else None,
+                "rss_last_mib": round(rss[-1][1] / 1024, 1) if rss else None,
+                "rss_growth_pct": round(growth, 2)})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

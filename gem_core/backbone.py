@@ -1,0 +1,249 @@
+"""Image backbone: a ResNet (18/34/50) in torchvision's module layout, an FPN, and the per-frame features.
+
+The ResNet's modules carry torchvision's names (``conv1``, ``bn1``, ``layer1.0.conv1``, ...,
+``layer1.0.downsample.0``, ``fc``), so a torchvision-format ImageNet state dict loads with strict key
+matching through `ResNet.load_pretrained` (a local file, ``torch.load(weights_only=True)``; nothing is
+downloaded). ``fc`` is kept only so that such a file matches strictly; the forward pass never uses it.
+
+`ImageEncoder` = ImageNet normalisation + ResNet + FPN; it maps the N camera images of one frame to
+`FrameFeatures`, which a streaming caller caches per history frame (see ``GEM.encode``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gem_core.config import ModelConfig
+
+IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
+IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+# depth -> (block type is bottleneck, blocks per stage)
+_RESNET_LAYOUT: dict[int, tuple[bool, tuple[int, int, int, int]]] = {
+    18: (False, (2, 2, 2, 2)),
+    34: (False, (3, 4, 6, 3)),
+    50: (True, (3, 4, 6, 3)),
+}
+
+
+class BasicBlock(nn.Module):
+    """torchvision's ``BasicBlock`` (ResNet-18/34): two 3x3 convolutions and a residual."""
+
+    expansion = 1
+
+    def __init__(self, in_channels: int, width: int, stride: int = 1) -> None:
+        super().__init__()
+        out_channels = width * self.expansion
+        self.conv1 = nn.Conv2d(in_channels, width, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(width, width, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(width)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride, bias=False), nn.BatchNorm2d(out_channels))
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class Bottleneck(nn.Module):
+    """torchvision's ``Bottleneck`` (ResNet-50, v1.5: the stride sits on the 3x3 convolution)."""
+
+    expansion = 4
+
+    def __init__(self, in_channels: int, width: int, stride: int = 1) -> None:
+        super().__init__()
+        out_channels = width * self.expansion
+        self.conv1 = nn.Conv2d(in_channels, width, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.conv2 = nn.Conv2d(width, width, 3, stride, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(width)
+        self.conv3 = nn.Conv2d(width, out_channels, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(out_channels)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, 1, stride, bias=False), nn.BatchNorm2d(out_channels))
+
+    def forward(self, x: Tensor) -> Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.relu(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(out))
+        return self.relu(out + identity)
+
+
+class ResNet(nn.Module):
+    """ResNet-18/34/50 with torchvision's parameter names; returns the stride 8/16/32 stage outputs.
+
+    Args:
+        depth: 18, 34 or 50.
+    """
+
+    def __init__(self, depth: int) -> None:
+        super().__init__()
+        if depth not in _RESNET_LAYOUT:
+            raise ValueError(f"ResNet depth must be one of {sorted(_RESNET_LAYOUT)}, got {depth}")
+        bottleneck, counts = _RESNET_LAYOUT[depth]
+        block = Bottleneck if bottleneck else BasicBlock
+        self.depth = depth
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        in_channels = 64
+        stages = []
+        for i, (count, width) in enumerate(zip(counts, (64, 128, 256, 512))):
+            blocks = []
+            for j in range(count):
+                stride = 2 if (i > 0 and j == 0) else 1
+                blocks.append(block(in_channels, width, stride))
+                in_channels = width * block.expansion
+            stages.append(nn.Sequential(*blocks))
+        self.layer1, self.layer2, self.layer3, self.layer4 = stages
+        self.avgpool = nn.AdaptiveAvgPool2d(1)
+        self.fc = nn.Linear(512 * block.expansion, 1000)  # kept for strict torchvision key matching only
+        # Output channels of layer2/3/4 (strides 8, 16, 32).
+        self.out_channels: tuple[int, int, int] = tuple(w * block.expansion for w in (128, 256, 512))  # type: ignore[assignment]
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """x: [B, 3, H, W] normalised images -> (C3 [B, c3, H/8, W/8], C4 [.., H/16, ..], C5 [.., H/32, ..])."""
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        c2 = self.layer1(x)
+        c3 = self.layer2(c2)
+        c4 = self.layer3(c3)
+        c5 = self.layer4(c4)
+        return c3, c4, c5
+
+    def load_pretrained(self, path: str | Path) -> None:
+        """Load a torchvision-format ResNet state dict from a local file, strict key matching.
+
+        Args:
+            path: a ``.pth``/``.pt`` file holding a state dict (or ``{"state_dict": ...}``) saved from
+                ``torchvision.models.resnet{18,34,50}``; loaded with ``torch.load(weights_only=True)``.
+
+        Raises:
+            FileNotFoundError: if ``path`` does not exist.
+            ValueError: if keys or shapes do not match this ResNet's depth (naming the file).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"ResNet weights file {path} does not exist")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+            state = state["state_dict"]
+        if not isinstance(state, dict):
+            raise ValueError(f"{path} does not hold a state dict (got {type(state).__name__})")
+        own = self.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        if missing or unexpected:
+            raise ValueError(
+                f"{path} does not match a torchvision ResNet-{self.depth}: missing keys {missing[:5]}"
+                f"{' ...' if len(missing) > 5 else ''}, unexpected keys {unexpected[:5]}"
+                f"{' ...' if len(unexpected) > 5 else ''}")
+        bad = [k for k in own if tuple(own[k].shape) != tuple(state[k].shape)]
+        if bad:
+            raise ValueError(f"{path}: shape mismatch for ResNet-{self.depth} keys {bad[:5]}, e.g. {bad[0]} "
+                             f"{tuple(state[bad[0]].shape)} vs {tuple(own[bad[0]].shape)}")
+        self.load_state_dict(state, strict=True)
+
+
+class FPN(nn.Module):
+    """Feature pyramid over C3/C4/C5: lateral 1x1, top-down nearest upsampling, 3x3 output convs.
+
+    Args:
+        in_channels: channels of C3, C4, C5.
+        channels: C, output channels of every level.
+    """
+
+    def __init__(self, in_channels: tuple[int, int, int], channels: int) -> None:
+        super().__init__()
+        self.lateral = nn.ModuleList(nn.Conv2d(c, channels, 1) for c in in_channels)
+        self.output = nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=1) for _ in in_channels)
+
+    def forward(self, feats: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """(C3, C4, C5) -> (P3, P4, P5), each [B, C, H_l, W_l] at strides 8, 16, 32."""
+        lat = [conv(f) for conv, f in zip(self.lateral, feats)]
+        for i in (1, 0):
+            lat[i] = lat[i] + F.interpolate(lat[i + 1], size=lat[i].shape[-2:], mode="nearest")
+        return tuple(conv(x) for conv, x in zip(self.output, lat))  # type: ignore[return-value]
+
+
+@dataclass
+class FrameFeatures:
+    """Multi-scale image features of one frame's N cameras (the unit of the streaming cache).
+
+    Attributes:
+        levels: per FPN level used by the sampler, [B, N, C, H_l, W_l].
+        strides: the levels' strides in pixels (e.g. (8, 16, 32)).
+        image_size: (H, W) pixels of the images the features came from (intrinsics refer to these).
+    """
+
+    levels: tuple[Tensor, ...]
+    strides: tuple[int, ...]
+    image_size: tuple[int, int]
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.levels[0].shape[0])
+
+    @property
+    def num_cameras(self) -> int:
+        return int(self.levels[0].shape[1])
+
+    def detach(self) -> FrameFeatures:
+        return FrameFeatures(tuple(x.detach() for x in self.levels), self.strides, self.image_size)
+
+    def to(self, device: torch.device | str) -> FrameFeatures:
+        return FrameFeatures(tuple(x.to(device) for x in self.levels), self.strides, self.image_size)
+
+
+class ImageEncoder(nn.Module):
+    """ImageNet normalisation + ResNet + FPN: camera images of one frame -> `FrameFeatures`."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.resnet = ResNet(cfg.backbone_depth)
+        self.fpn = FPN(self.resnet.out_channels, cfg.fpn_channels)
+        self.strides = tuple(cfg.fpn_strides)
+        self.frozen_bn = cfg.backbone_frozen_bn
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def train(self, mode: bool = True) -> ImageEncoder:
+        super().train(mode)
+        if mode and self.frozen_bn:
+            for m in self.resnet.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.eval()
+        return self
+
+    def forward(self, images: Tensor) -> FrameFeatures:
+        """images: [B, N, 3, H, W] RGB in [0, 1] -> `FrameFeatures` with levels [B, N, C, H/s, W/s]."""
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, N, 3, H, W] RGB in [0, 1], got shape {tuple(images.shape)}")
+        b, n, _, h, w = images.shape
+        x = (images.reshape(b * n, 3, h, w) - self.mean) / self.std
+        pyramid = self.fpn(self.resnet(x))
+        by_stride = dict(zip((8, 16, 32), pyramid))
+        levels = tuple(by_stride[s].reshape(b, n, *by_stride[s].shape[1:]) for s in self.strides)
+        return FrameFeatures(levels=levels, strides=self.strides, image_size=(h, w))
+
+
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock", "Bottleneck", "ResNet", "FPN", "FrameFeatures",
+           "ImageEncoder"]

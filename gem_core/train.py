@@ -1,0 +1,464 @@
+"""``gem-train``: train GEM on an Occ3D-nuScenes (or ``gem-synth``) dataset.
+
+AdamW (paper: lr 2e-4, weight decay 0.01), a linear warm-up followed by a cosine decay to zero, gradient
+clipping, the loss of :mod:`gem_core.losses` over every future step (0.5 ... 3 s) with the camera mask,
+periodic checkpoints (``<out>/last.pt``) and a final one (``<out>/final.pt``), resuming, deterministic
+seeds, and multi-GPU through ``torchrun`` (DistributedDataParallel + DistributedSampler when
+WORLD_SIZE > 1; ``--ddp`` forces the process group even for one process, e.g. gloo on CPU).
+
+Quick runs may supervise on a coarser grid (``--grid-voxel 1.6``): the model splats on that grid and the
+labels are coarsened to it with :func:`gem_core.losses.coarsen_labels` (occupied classes win over free).
+
+Examples::
+
+    gem-train --data /data/nuscenes --version v1.0-trainval --preset PAPER --device cuda --out runs/paper
+    torchrun --nproc_per_node 8 -m gem_core.train --data ... --preset PAPER --device cuda --out runs/paper
+    gem-train --data /tmp/synth --version v1.0-synth --preset SMALL --samples 4 --max-steps 200 \\
+        --grid-voxel 1.6 --out /tmp/overfit
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from gem_core.checkpoint import load_checkpoint, save_checkpoint
+from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig, TrainConfig
+from gem_core.losses import LossTerms, coarsen_labels, gem_loss
+
+__all__ = [
+    "RunOptions",
+    "TrainResult",
+    "coarse_grid",
+    "coarsening_factor",
+    "supervision_targets",
+    "predict_probabilities",
+    "compute_loss",
+    "warmup_cosine",
+    "build_dataset",
+    "train",
+    "build_parser",
+    "main",
+]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What a training run does besides the optimisation itself (the command line's non-config part).
+
+    Attributes:
+        data: dataset root; version: nuScenes table folder; split: dataset split.
+        out: output folder (checkpoints, ``history.json``).
+        device: "cpu", "cuda" or "cuda:N".
+        max_steps: length of the run in optimiser steps, which also sets the LR schedule (None =
+            ``epochs`` full passes).
+        stop_after: leave this invocation after this many steps of its own (as an interruption would),
+            writing ``last.pt``; a later ``resume`` continues the same schedule. None = run to the end.
+        samples: use only the first N samples (overfitting / smoke runs); None = all.
+        resume: checkpoint to resume from (None = fresh start).
+        workers: DataLoader worker processes.
+        checkpoint_every: optimiser steps between ``last.pt`` checkpoints (0 = epoch ends only).
+        label_grid: the grid of the dataset's label files.
+        ddp: force a process group (and DDP) even for WORLD_SIZE = 1.
+        progress: show a tqdm bar (rank 0 only).
+    """
+
+    data: str
+    version: str = "v1.0-trainval"
+    split: str = "train"
+    out: str = "runs/gem"
+    device: str = "cpu"
+    max_steps: int | None = None
+    stop_after: int | None = None
+    samples: int | None = None
+    resume: str | None = None
+    workers: int = 0
+    checkpoint_every: int = 500
+    label_grid: GridConfig = OCC3D_GRID
+    ddp: bool = False
+    progress: bool = True
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    history: list[dict[str, float]]  # one entry per optimiser step: step, total, ce, lovasz, plan, lr
+    final_checkpoint: Path
+    steps: int
+    seconds: float
+
+
+def coarse_grid(grid: GridConfig, voxel_size: float) -> GridConfig:
+    """The same extent as ``grid`` with bigger voxels (must divide every range)."""
+    return replace(grid, voxel_size=voxel_size)
+
+
+def coarsening_factor(label_grid: GridConfig, model_grid: GridConfig) -> int:
+    """Integer f with model voxel = f · label voxel over the same extent; ValueError otherwise."""
+    f = model_grid.voxel_size / label_grid.voxel_size
+    same_extent = (label_grid.x_range, label_grid.y_range, label_grid.z_range) == \
+        (model_grid.x_range, model_grid.y_range, model_grid.z_range)
+    if not same_extent or abs(f - round(f)) > 1e-6 or round(f) < 1:
+        raise ValueError(f"model grid {model_grid} is not an integer coarsening of the label grid {label_grid}")
+    factor = int(round(f))
+    for n in label_grid.shape:
+        if n % factor:
+            raise ValueError(f"label grid shape {label_grid.shape} is not divisible by the coarsening factor {factor}")
+    return factor
+
+
+def supervision_targets(batch, label_grid: GridConfig, model_grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Future labels and camera masks on the model's grid.
+
+    Args:
+        batch: a :class:`gem_core.data.Batch` (future_labels [B, K, X, Y, Z], future_mask alike).
+
+    Returns:
+        (labels [B, K, X', Y', Z'] int64, mask [B, K, X', Y', Z'] bool) on ``model_grid``.
+    """
+    factor = coarsening_factor(label_grid, model_grid)
+    labels, mask = coarsen_labels(batch.future_labels, batch.future_mask, factor)
+    assert mask is not None
+    return labels, mask
+
+
+def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_world: bool = False):
+    """Run the network and splat its Gaussian world at the batch's future times.
+
+    Args:
+        model: GEM (or a DDP wrapper of it).
+        batch: a Batch on the model's device.
+        grid: the grid to splat on.
+        static_world: zero every velocity (the "motion off" baseline: primitives static in the ego frame).
+
+    Returns:
+        (probs [B, K, X, Y, Z, 18], output): the splatted class probabilities and the GEMOutput.
+    """
+    from gem_core.splat import splat_to_voxels
+
+    out = model(batch)
+    world = out.world
+    if static_world:
+        world = without_motion(world)
+    sliced = world.slice_at(batch.future_times)
+    return splat_to_voxels(sliced, grid=grid), out
+
+
+def without_motion(world):
+    """The world with every velocity zeroed (``vel_ego`` and ``vel_dyn``): static in the ego frame.
+
+    Raises:
+        ValueError: for worlds without separate velocities (the full-4D ablation).
+    """
+    if not (hasattr(world, "vel_ego") and hasattr(world, "vel_dyn")):
+        raise ValueError(f"the motion-off baseline needs a GaussianWorld with vel_ego/vel_dyn, got {type(world).__name__}")
+    return dataclasses.replace(world, vel_ego=torch.zeros_like(world.vel_ego), vel_dyn=torch.zeros_like(world.vel_dyn))
+
+
+def compute_loss(model: nn.Module, batch, train_cfg: TrainConfig, model_grid: GridConfig,
+                 label_grid: GridConfig) -> tuple[LossTerms, torch.Tensor, torch.Tensor]:
+    """Forward pass and the GEM loss of one batch.
+
+    Returns:
+        (loss terms, probs [B, K, X, Y, Z, 18], labels [B, K, X, Y, Z] on the model grid).
+    """
+    probs, out = predict_probabilities(model, batch, model_grid)
+    labels, mask = supervision_targets(batch, label_grid, model_grid)
+    terms = gem_loss(probs, labels, mask, out.waypoints, batch.future_waypoints, train_cfg)
+    return terms, probs, labels
+
+
+def warmup_cosine(step: int, warmup: int, total: int) -> float:
+    """LR factor: linear warm-up from 1/warmup to 1 over ``warmup`` steps, then cosine to 0 at ``total``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    span = max(1, total - warmup)
+    progress = min(1.0, (step - warmup) / span)
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
+    """The OccDataset matching the model's cameras, image size, history and future, maybe subset."""
+    from gem_core.data import DatasetConfig, ImageConfig, OccDataset
+    from gem_core.data.nuscenes import CAMERA_CHANNELS
+
+    if model_cfg.num_cameras > len(CAMERA_CHANNELS):
+        raise ValueError(f"num_cameras {model_cfg.num_cameras} exceeds the {len(CAMERA_CHANNELS)} nuScenes cameras")
+    ds_cfg = DatasetConfig(
+        image=ImageConfig(image_size=tuple(model_cfg.image_size)),
+        num_history=model_cfg.num_history,
+        num_future=model_cfg.num_waypoints,
+        cameras=CAMERA_CHANNELS[: model_cfg.num_cameras],
+        load_lidar=model_cfg.anchor_init == "lidar",
+        grid=options.label_grid,
+    )
+    dataset = OccDataset(options.data, version=options.version, split=options.split, config=ds_cfg)
+    if len(dataset) == 0:
+        raise ValueError(f"dataset {options.data} ({options.version}, split {options.split!r}) has no samples")
+    if options.samples is not None:
+        dataset = Subset(dataset, list(range(min(options.samples, len(dataset)))))
+    return dataset
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (all devices)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _worker_init(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _distributed_setup(options: RunOptions) -> tuple[bool, int, int]:
+    """Initialise torch.distributed from torchrun's environment when needed -> (active, rank, world)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1 and not options.ddp:
+        return False, 0, 1
+    import torch.distributed as dist
+
+    backend = "nccl" if options.device.startswith("cuda") else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend=backend)
+    return True, dist.get_rank(), dist.get_world_size()
+
+
+def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
+          dataset: Dataset | None = None) -> TrainResult:
+    """Train GEM and write checkpoints to ``options.out``.
+
+    Args:
+        model_cfg: the network (its ``grid`` is the supervision grid).
+        train_cfg: optimisation and loss settings.
+        options: data, output, device, stopping, resuming.
+        dataset: an already-built dataset of Samples (default: :func:`build_dataset`).
+
+    Returns:
+        :class:`TrainResult` with the per-step loss history.
+    """
+    from gem_core.data import collate_samples
+    from gem_core.model import GEM
+
+    distributed, rank, world = _distributed_setup(options)
+    device = torch.device(options.device)
+    if device.type == "cuda" and distributed:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    seed_everything(train_cfg.seed)
+    coarsening_factor(options.label_grid, model_cfg.grid)  # fail early on an incompatible grid
+    if dataset is None:
+        dataset = build_dataset(options, model_cfg)
+
+    model = GEM(model_cfg).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+
+    sampler = None
+    if distributed:
+        from torch.utils.data.distributed import DistributedSampler
+
+        sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=train_cfg.seed)
+    generator = torch.Generator().manual_seed(train_cfg.seed)
+    loader = DataLoader(
+        dataset, batch_size=train_cfg.batch_size, shuffle=sampler is None, sampler=sampler,
+        num_workers=options.workers, collate_fn=collate_samples, generator=generator,
+        worker_init_fn=_worker_init, drop_last=False, pin_memory=device.type == "cuda",
+        persistent_workers=options.workers > 0,
+    )
+    steps_per_epoch = len(loader)
+    total_steps = options.max_steps if options.max_steps is not None else train_cfg.epochs * steps_per_epoch
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: warmup_cosine(s, train_cfg.warmup_iters, total_steps))
+
+    step, start_epoch, skip_batches = 0, 0, 0
+    if options.resume:
+        ckpt = load_checkpoint(options.resume, map_location="cpu")
+        if ckpt.model_config != model_cfg:
+            from gem_core.checkpoint import config_differences
+
+            raise ValueError(f"--resume {options.resume}: the checkpoint's model config differs: "
+                             f"{'; '.join(config_differences(ckpt.model_config, model_cfg))}")
+        model.load_state_dict(ckpt.model_state)
+        if ckpt.optimizer_state is not None:
+            optimizer.load_state_dict(ckpt.optimizer_state)
+        if ckpt.scheduler_state is not None:
+            scheduler.load_state_dict(ckpt.scheduler_state)
+        step = ckpt.step
+        start_epoch = step // steps_per_epoch
+        skip_batches = step % steps_per_epoch
+
+    net: nn.Module = model
+    if distributed:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+
+    out_dir = Path(options.out)
+    if rank == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    history: list[dict[str, float]] = []
+    bar = None
+    if options.progress and rank == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total_steps, initial=step, desc="gem-train", unit="step", dynamic_ncols=True)
+
+    def save(name: str, epoch: int) -> Path:
+        metrics = {k: v for k, v in history[-1].items() if k != "step"} if history else {}
+        return save_checkpoint(out_dir / name, model, model_cfg, train_config=train_cfg, optimizer=optimizer,
+                               scheduler=scheduler, epoch=epoch, step=step, metrics=metrics)
+
+    started = time.perf_counter()
+    end_step = total_steps if options.stop_after is None else min(total_steps, step + options.stop_after)
+    epoch = start_epoch
+    model.train()
+    while step < end_step:
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        generator.manual_seed(train_cfg.seed + epoch)  # the same shuffle per epoch after a resume
+        batches = iter(loader)
+        if skip_batches:
+            batches = itertools.islice(batches, skip_batches, None)
+            skip_batches = 0
+        for batch in batches:
+            if step >= end_step:
+                break
+            t0 = time.perf_counter()
+            batch = batch.to(device)
+            terms, _, _ = compute_loss(net, batch, train_cfg, model_cfg.grid, options.label_grid)
+            if not torch.isfinite(terms.total):
+                raise FloatingPointError(f"non-finite loss at step {step}: {terms}")
+            optimizer.zero_grad(set_to_none=True)
+            terms.total.backward()
+            if train_cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            record = {"step": step, "total": float(terms.total.detach()), "ce": float(terms.ce.detach()),
+                      "lovasz": float(terms.lovasz.detach()), "plan": float(terms.plan.detach()),
+                      "lr": scheduler.get_last_lr()[0]}
+            history.append(record)
+            if bar is not None:
+                rate = batch.batch_size * world / max(time.perf_counter() - t0, 1e-9)
+                bar.set_postfix(loss=f"{record['total']:.3f}", ce=f"{record['ce']:.3f}",
+                                lov=f"{record['lovasz']:.3f}", plan=f"{record['plan']:.3f}",
+                                sps=f"{rate:.2f}", refresh=False)
+                bar.update(1)
+            if rank == 0 and options.checkpoint_every and step % options.checkpoint_every == 0:
+                save("last.pt", epoch)
+        epoch += 1
+        if rank == 0 and step < end_step:
+            save("last.pt", epoch)
+    if bar is not None:
+        bar.close()
+    final = out_dir / ("final.pt" if step >= total_steps else "last.pt")
+    if rank == 0:
+        if step >= total_steps:
+            save("final.pt", epoch)
+        save("last.pt", epoch)
+        with open(out_dir / "history.json", "w", encoding="utf-8") as f:
+            json.dump(history, f)
+    if distributed:
+        import torch.distributed as dist
+
+        dist.barrier()
+        dist.destroy_process_group()
+    return TrainResult(history=history, final_checkpoint=final, steps=step, seconds=time.perf_counter() - started)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gem-train", description="Train GEM on Occ3D-nuScenes or a gem-synth dataset.")
+    p.add_argument("--data", required=True, help="dataset root (nuScenes tables, samples/, gts/)")
+    p.add_argument("--version", default="v1.0-trainval", help="nuScenes table folder (v1.0-trainval, v1.0-mini, ...)")
+    p.add_argument("--split", default="train", help="dataset split (train, val, mini_train, all, ...)")
+    p.add_argument("--preset", default="SMALL", choices=sorted(PRESETS), help="model preset")
+    p.add_argument("--num-gaussians", type=int, help="override ModelConfig.num_gaussians")
+    p.add_argument("--embed-dim", type=int, help="override ModelConfig.embed_dim")
+    p.add_argument("--num-blocks", type=int, help="override ModelConfig.num_blocks")
+    p.add_argument("--num-cameras", type=int, help="override ModelConfig.num_cameras (the first N nuScenes cameras)")
+    p.add_argument("--num-history", type=int, help="override ModelConfig.num_history (keyframes, newest included)")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="override ModelConfig.image_size")
+    p.add_argument("--grid-voxel", type=float, help="supervise on a coarser grid of this voxel size (m), e.g. 1.6")
+    p.add_argument("--epochs", type=int, help="override TrainConfig.epochs")
+    p.add_argument("--max-steps", type=int, help="run length in optimiser steps (also the LR schedule's length)")
+    p.add_argument("--stop-after", type=int, help="leave after N steps of this invocation (resume later)")
+    p.add_argument("--samples", type=int, help="use only the first N samples (overfit / smoke runs)")
+    p.add_argument("--batch-size", type=int, help="per-process batch size (TrainConfig.batch_size)")
+    p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr)")
+    p.add_argument("--warmup-iters", type=int, help="warm-up steps (TrainConfig.warmup_iters)")
+    p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
+    p.add_argument("--seed", type=int, help="TrainConfig.seed")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--out", default="runs/gem", help="output folder")
+    p.add_argument("--resume", help="checkpoint to resume from ('auto' = <out>/last.pt if present)")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="steps between <out>/last.pt checkpoints")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
+    p.add_argument("--ddp", action="store_true", help="use a process group even with WORLD_SIZE=1 (smoke tests)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p
+
+
+def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
+    """Translate parsed arguments into the two frozen configs (presets + overrides)."""
+    model_cfg = PRESETS[args.preset]
+    overrides = {}
+    for field_name, value in (("num_gaussians", args.num_gaussians), ("embed_dim", args.embed_dim),
+                              ("num_blocks", args.num_blocks), ("num_cameras", args.num_cameras),
+                              ("num_history", args.num_history)):
+        if value is not None:
+            overrides[field_name] = value
+    if args.image_size is not None:
+        overrides["image_size"] = tuple(args.image_size)
+    if args.grid_voxel is not None:
+        overrides["grid"] = coarse_grid(model_cfg.grid, args.grid_voxel)
+    model_cfg = replace(model_cfg, **overrides)
+    train_over = {}
+    for field_name, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr),
+                              ("warmup_iters", args.warmup_iters), ("seed", args.seed)):
+        if value is not None:
+            train_over[field_name] = value
+    if args.no_camera_mask:
+        train_over["use_camera_mask"] = False
+    return model_cfg, replace(TrainConfig(), **train_over)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    model_cfg, train_cfg = configs_from_args(args)
+    resume = args.resume
+    if resume == "auto":
+        candidate = Path(args.out) / "last.pt"
+        resume = str(candidate) if candidate.is_file() else None
+    options = RunOptions(
+        data=args.data, version=args.version, split=args.split, out=args.out, device=args.device,
+        max_steps=args.max_steps, stop_after=args.stop_after, samples=args.samples, resume=resume,
+        workers=args.workers,
+        checkpoint_every=args.checkpoint_every, ddp=args.ddp, progress=not args.no_progress,
+    )
+    result = train(model_cfg, train_cfg, options)
+    if result.history:
+        first, last = result.history[0], result.history[-1]
+        print(f"gem-train: {result.steps} steps in {result.seconds:.1f} s; loss {first['total']:.4f} -> "
+              f"{last['total']:.4f}; final checkpoint {result.final_checkpoint}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,589 @@
+"""``gem_node``: six cameras + odometry in; future occupancy, the planned path and a query service out.
+
+Data path: camera messages -> :class:`~gem_ros.sync.CameraSynchroniser` (6-camera frame) + nearest
+odometry pose -> :class:`~gem_ros.sync.FrameHistory` (2 s) -> on each keyframe (or at a fixed rate) a
+worker thread runs :class:`ForecastRunner` (decode + encode only the frames not yet cached, then GEM's
+forward) -> the Gaussian world is kept -> per horizon ``slice_at`` + ``splat_sparse`` -> PointCloud2;
+plan -> Path; world -> gem_msgs/GaussianWorld + MarkerArray. ``~/query_occupancy`` slices the kept world
+at any t in the horizon without re-running the encoder.
+
+Time: forecast t is seconds after the newest synchronised camera stamp (the observation); outputs carry
+header.stamp = the observation and frame_id = ``base_frame``.
+
+Run: ``ros2 run gem_ros gem_node --ros-args --params-file gem_ros/config/gem_node.yaml`` or
+``gem_node`` / ``python -m gem_ros.node`` with the same arguments.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry, Path
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_msgs.msg import Header
+from visualization_msgs.msg import MarkerArray
+
+from gem_core.config import GridConfig, ModelConfig
+from gem_core.data.dataset import OccDataset
+from gem_core.data.images import ImageConfig
+from gem_core.gaussians import GaussianWorld
+from gem_core.geometry import planar_pose_delta
+from gem_core.heads import plan_pose_at
+from gem_core.splat import splat_sparse
+from gem_ros import conversions as conv
+from gem_ros.conversions import InputRejected, RejectReason
+from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix, model_config,
+                            output_grid)
+from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
+
+_HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """One inference result, kept by the node until the next one (immutable once published).
+
+    Attributes:
+        world: the Gaussian world, batch size 1, on the model's device (ego frame at the observation).
+        waypoints: [1, K, 2] planned positions, metres, waypoint k at (k + 1) * frame_dt.
+        observation_ns: stamp of the newest frame it was inferred from (t = 0), ns.
+        horizon: s, the largest valid query time.
+    """
+
+    world: GaussianWorld
+    waypoints: torch.Tensor
+    observation_ns: int
+    horizon: float
+
+
+class ForecastRunner:
+    """GEM behind one call: frames (with poses) in, :class:`Forecast` out. Caches per-frame encoder features.
+
+    Args:
+        cfg: the model configuration.
+        checkpoint: path of a gem-train checkpoint, or "" for a randomly initialised model.
+        device: torch device string.
+
+    Raises:
+        ValueError / FileNotFoundError: the checkpoint does not exist or does not match ``cfg``.
+    """
+
+    def __init__(self, cfg: ModelConfig, checkpoint: str, device: str, splat_backend: str = "auto",
+                 grid: GridConfig | None = None) -> None:
+        from gem_core.model import GEM
+
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.image_cfg = ImageConfig(image_size=cfg.image_size)
+        if checkpoint:
+            from gem_core.checkpoint import load_model
+            self.model, _ = load_model(checkpoint, expected_cfg=cfg, device=self.device)
+        else:
+            torch.manual_seed(0)
+            self.model = GEM(cfg).to(self.device)
+        self.model.eval()
+        self.randomly_initialised = not checkpoint
+        self.splat_backend = splat_backend
+        self.grid = grid or cfg.grid
+
+    @torch.inference_mode()
+    def warm_up(self) -> None:
+        """Splat a one-Gaussian world once (builds the C++ splat kernel now rather than on the first keyframe)."""
+        one = lambda *shape: torch.ones(1, 1, *shape, device=self.device)  # noqa: E731
+        world = GaussianWorld(means=one(3) * 0.2, t_anchor=one(), vel_ego=one(3) * 0, vel_dyn=one(3) * 0,
+                              alpha=one() * 0.5, scales=one(3), quats=torch.tensor([[[1.0, 0, 0, 0]]], device=self.device),
+                              sigma_t=one(), opacity=one() * 0.5, logits=one(18))
+        splat_sparse(world.slice_at(0.0), self.grid, backend=self.splat_backend)
+
+    def decode(self, frame: SyncedFrame, infos: list[tuple[np.ndarray, tuple[int, int]] | None],
+               raw: bool) -> None:
+        """Decode and resize the frame's images into ``frame.cache`` ("images" [N, 3, H, W], "intrinsics" [N, 3, 3]).
+
+        Raises:
+            InputRejected: NO_CAMERA_INFO or the decoder's reasons; ``detail`` names the camera index.
+        """
+        if "images" in frame.cache:
+            return
+        images, ks = [], []
+        for cam, msg in enumerate(frame.messages):
+            info = infos[cam]
+            if info is None:
+                raise InputRejected(RejectReason.NO_CAMERA_INFO, f"camera {cam}: no CameraInfo received yet")
+            k, src_size = info
+            try:
+                rgb, tf = (conv.decode_raw_image if raw else conv.decode_compressed_image)(msg, src_size, self.image_cfg)
+            except InputRejected as exc:
+                raise InputRejected(exc.reason, f"camera {cam}: {exc.detail}") from None
+            images.append(conv.image_to_tensor(rgb))
+            ks.append(torch.from_numpy(tf.adjust_intrinsics(k)).float())
+        frame.cache["images"] = torch.stack(images)
+        frame.cache["intrinsics"] = torch.stack(ks)
+
+    @torch.inference_mode()
+    def forecast(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray) -> Forecast:
+        """Run GEM on T frames (oldest first, each decoded and with a pose); encodes only uncached frames.
+
+        Args:
+            frames: T frames, the newest last; ``frame.pose`` = [4, 4] base -> odom.
+            cam_to_ego: [N, 4, 4] camera (optical) -> base transforms, the same for every frame.
+        """
+        from gem_core.model import GEMInput
+
+        t_count, n = len(frames), len(frames[0].messages)
+        for f in frames:
+            if "features" not in f.cache:
+                f.cache["features"] = self.model.encode(f.cache["images"][None].to(self.device))
+        now = frames[-1]
+        poses = torch.from_numpy(np.stack([f.pose for f in frames]))                       # [T, 4, 4] float64
+        ego_to_current = torch.linalg.inv(poses[-1]) @ poses                                 # [T, 4, 4]
+        times = np.array([(f.stamp_ns - now.stamp_ns) / NS for f in frames])                 # [T] s
+        history = planar_pose_delta(poses[-1].expand(t_count, 4, 4), poses).numpy()          # [T, 3] (x, y, yaw)
+        ego_state = OccDataset._ego_state(history, times)                                    # [5]
+        h, w = self.cfg.image_size
+        f32 = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=self.device)[None]  # noqa: E731
+        inp = GEMInput(
+            images=torch.zeros(1, 1, 1, 1, 1, 1, device=self.device).expand(1, t_count, n, 3, h, w),
+            intrinsics=torch.stack([f.cache["intrinsics"] for f in frames]).to(self.device)[None],
+            cam_to_ego=f32(np.broadcast_to(cam_to_ego, (t_count, n, 4, 4))),
+            ego_to_current=f32(ego_to_current.numpy()), frame_times=f32(times), ego_state=f32(ego_state),
+            ego_history=f32(history))
+        out = self.model(inp, features=[f.cache["features"] for f in frames])
+        return Forecast(world=out.world, waypoints=out.waypoints, observation_ns=now.stamp_ns,
+                        horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt))
+
+    @torch.inference_mode()
+    def occupancy(self, forecast: Forecast, times_s: list[float], min_probability: float,
+                  classes: list[int] | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Occupied voxels at each query time: per time (centres [P, 3] m, labels [P], probability [P])."""
+        sliced = forecast.world.slice_at(torch.tensor([times_s], dtype=torch.float32, device=self.device))
+        occ = splat_sparse(sliced, self.grid, min_probability=min_probability, classes=classes,
+                           backend=self.splat_backend)
+        t_index = occ.indices[:, 1].cpu().numpy()
+        centres, labels, prob = occ.centres.cpu().numpy(), occ.labels.cpu().numpy(), occ.probability.cpu().numpy()
+        return [(centres[t_index == i], labels[t_index == i], prob[t_index == i]) for i in range(len(times_s))]
+
+    @torch.inference_mode()
+    def plan_pose(self, forecast: Forecast, t: float) -> tuple[float, float, float]:
+        """Planned (x, y, yaw) at time t, ego frame at the observation."""
+        x, y, yaw = plan_pose_at(forecast.waypoints, t, dt=self.cfg.frame_dt)[0].tolist()
+        return x, y, yaw
+
+
+class GemNode(Node):
+    """The live GEM node (see the module docstring). Raises ParameterError / ValueError at construction."""
+
+    def __init__(self, **kwargs) -> None:  # kwargs: rclpy Node options (parameter_overrides, ...)
+        super().__init__("gem_node", **kwargs)
+        self.p: NodeParams = declare_node_params(self)
+        self.cfg = model_config(self.p)
+        log = self.get_logger()
+        if self.p.num_threads:
+            torch.set_num_threads(self.p.num_threads)
+        self.runner = ForecastRunner(self.cfg, self.p.checkpoint, self.p.device, self.p.splat_backend,
+                                     output_grid(self.p))
+        self.runner.warm_up()
+        if self.runner.randomly_initialised:
+            for line in ("!" * 72, "gem_node: parameter 'checkpoint' is empty: running a RANDOMLY INITIALISED GEM.",
+                         "Its occupancy and plan are meaningless; pass checkpoint:=<file from gem-train>.", "!" * 72):
+                log.warning(line)
+        n = self.cfg.num_cameras
+        self.camera_names = [str(f) for f in self.p.camera_frames]
+        self.cam_to_ego = conv.extrinsics_from_list(self.p.camera_extrinsics, n)
+        self.extrinsics_source = ["parameter"] * n
+        self.infos: list[tuple[np.ndarray, tuple[int, int]] | None] = [None] * n
+
+        self.lock = threading.Lock()
+        self.sync = CameraSynchroniser(n, self.p.sync_tolerance)
+        self.poses = PoseBuffer(span_s=max(5.0, 2 * self.p.history_length))
+        self.history = FrameHistory(self.p.history_length, self.cfg.frame_dt, self.cfg.num_history,
+                                    self.p.history_tolerance)
+        self.pending: list[SyncedFrame] = []      # synchronised frames waiting for odometry
+        self.last_kept_ns: int | None = None
+        self.newest_seen_ns: int | None = None
+        self.rejected: Counter[RejectReason] = Counter()
+        self.rejected_by_camera: Counter[tuple[int, RejectReason]] = Counter()
+        self.last_receipt = [None] * n            # monotonic time of each camera's last message
+        self.frame_ready_wall: dict[int, float] = {}  # frame stamp -> monotonic time it was complete
+        self.started = time.monotonic()
+        self.inferences = 0
+        self.latencies: list[float] = []
+        self.resets = 0
+        self.forecast: Forecast | None = None
+
+        inputs = MutuallyExclusiveCallbackGroup()
+        services = MutuallyExclusiveCallbackGroup()
+        timers = MutuallyExclusiveCallbackGroup()
+        raw = self.p.image_transport == "raw"
+        for cam, topic in enumerate(self.p.camera_topics):
+            self.create_subscription(Image if raw else CompressedImage, topic,
+                                     lambda msg, cam=cam: self._on_image(cam, msg), qos_profile_sensor_data,
+                                     callback_group=inputs)
+        for cam, topic in enumerate(self.p.camera_info_topics):
+            self.create_subscription(CameraInfo, topic, lambda msg, cam=cam: self._on_camera_info(cam, msg),
+                                     qos_profile_sensor_data, callback_group=inputs)
+        self.create_subscription(Odometry, self.p.odom_topic, self._on_odom, qos_profile_sensor_data,
+                                 callback_group=inputs)
+        if _HAVE_TF2_MSGS:
+            from tf2_msgs.msg import TFMessage
+            latched = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                                 reliability=ReliabilityPolicy.RELIABLE)
+            self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, latched, callback_group=inputs)
+        else:
+            log.info("tf2_msgs is not installed: camera extrinsics come from parameter 'camera_extrinsics'")
+
+        out_qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self.cloud_pubs = [self.create_publisher(PointCloud2, f"~/occupancy/{horizon_topic_suffix(h)}", out_qos)
+                           for h in self.p.horizons]
+        self.plan_pub = self.create_publisher(Path, "~/plan", out_qos)
+        from gem_msgs.msg import GaussianWorld as GaussianWorldMsg
+        from gem_msgs.srv import QueryOccupancy
+        self.world_pub = self.create_publisher(GaussianWorldMsg, "~/gaussians", out_qos) \
+            if self.p.publish_gaussians else None
+        self.marker_pub = self.create_publisher(MarkerArray, "~/gaussian_markers", out_qos) \
+            if self.p.publish_markers else None
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_service(QueryOccupancy, "~/query_occupancy", self._on_query, callback_group=services)
+        self.create_timer(self.p.diagnostics_period, self._publish_diagnostics, callback_group=timers)
+        if self.p.inference_trigger == "fixed_rate":
+            self.create_timer(1.0 / self.p.inference_rate, self._trigger, callback_group=timers)
+
+        self._wake = threading.Condition(self.lock)
+        self._work_pending = False
+        self._stopping = False
+        self._last_inferred_ns: int | None = None
+        self._worker = threading.Thread(target=self._work_loop, name="gem_inference", daemon=True)
+        self._worker.start()
+        log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
+                 f"device {self.p.device}, trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
+
+    # --- bookkeeping ---------------------------------------------------------------------------------
+    def _reject(self, exc: InputRejected, camera: int | None = None) -> None:
+        """Count and log (throttled) one rejected input. Call with ``self.lock`` held."""
+        self.rejected[exc.reason] += 1
+        where = "odometry" if camera is None else self.camera_names[camera]
+        if camera is not None:
+            self.rejected_by_camera[(camera, exc.reason)] += 1
+        self.get_logger().warning(f"rejected input from {where}: {exc} (total {exc.reason.value}: "
+                                  f"{self.rejected[exc.reason]})", throttle_duration_sec=2.0)
+
+    def _check_time(self, stamp_ns: int) -> None:
+        """Detect time jumping backwards (bag loop): reset the pipeline. Call with the lock held."""
+        if self.newest_seen_ns is not None and stamp_ns < self.newest_seen_ns - self.p.time_jump_threshold * NS:
+            self.rejected[RejectReason.TIME_JUMP_BACK] += 1
+            self.resets += 1
+            self.get_logger().warning(
+                f"time jumped back from {self.newest_seen_ns / NS:.3f} s to {stamp_ns / NS:.3f} s: history reset")
+            self.sync.reset()
+            self.poses.reset()
+            self.history.reset()
+            self.pending.clear()
+            self.frame_ready_wall.clear()
+            self.last_kept_ns = None
+            self._last_inferred_ns = None
+            self.newest_seen_ns = stamp_ns
+        elif self.newest_seen_ns is None or stamp_ns > self.newest_seen_ns:
+            self.newest_seen_ns = stamp_ns
+
+    # --- input callbacks -----------------------------------------------------------------------------
+    def _on_camera_info(self, cam: int, msg: CameraInfo) -> None:
+        try:
+            info = conv.camera_info_to_k(msg)
+        except InputRejected as exc:
+            with self.lock:
+                self._reject(exc, cam)
+            return
+        self.infos[cam] = info
+
+    def _on_tf_static(self, msg) -> None:  # tf2_msgs/TFMessage
+        for tr in msg.transforms:
+            if tr.header.frame_id.lstrip("/") != self.p.base_frame or tr.child_frame_id not in self.camera_names:
+                continue
+            cam = self.camera_names.index(tr.child_frame_id)
+            try:
+                self.cam_to_ego[cam] = conv.transform_to_matrix(tr.transform)
+                self.extrinsics_source[cam] = "/tf_static"
+            except ValueError as exc:
+                self.get_logger().warning(f"/tf_static {tr.child_frame_id}: {exc}", throttle_duration_sec=2.0)
+
+    def _on_image(self, cam: int, msg) -> None:
+        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
+        with self.lock:
+            self.last_receipt[cam] = time.monotonic()
+            self._check_time(stamp_ns)
+            try:
+                frame = self.sync.add(cam, stamp_ns, msg)
+            except InputRejected as exc:
+                self._reject(exc, cam)
+                return
+            if frame is not None:
+                self.frame_ready_wall[frame.stamp_ns] = time.monotonic()
+                self.pending.append(frame)
+                self._resolve_pending()
+
+    def _on_odom(self, msg: Odometry) -> None:
+        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
+        with self.lock:
+            try:
+                pose = conv.odometry_to_pose(msg)
+            except InputRejected as exc:
+                self._reject(exc)
+                return
+            self._check_time(stamp_ns)
+            try:
+                self.poses.add(stamp_ns, pose)
+            except InputRejected as exc:
+                self._reject(exc)
+                return
+            self._resolve_pending()
+
+    def _resolve_pending(self) -> None:
+        """Give waiting frames their nearest odometry pose once it is decided. Lock held."""
+        newest = self.poses.newest_ns
+        while self.pending:
+            frame = self.pending[0]
+            decided = newest is not None and newest >= frame.stamp_ns
+            if not decided and len(self.pending) <= 3:
+                break
+            self.pending.pop(0)
+            pose = self.poses.nearest(frame.stamp_ns, self.p.odom_tolerance)
+            if pose is None:
+                self._reject(InputRejected(RejectReason.NO_ODOMETRY,
+                                           f"no odometry within {self.p.odom_tolerance} s of frame "
+                                           f"{frame.stamp_ns / NS:.3f} s"))
+                continue
+            frame.pose = pose
+            self._keep(frame)
+
+    def _keep(self, frame: SyncedFrame) -> None:
+        """Store a posed frame in the history; trigger inference on keyframes. Lock held."""
+        if self.p.inference_trigger == "keyframe":
+            spacing_ns = NS / self.p.keyframe_rate - self.p.sync_tolerance * NS
+            if self.last_kept_ns is not None and frame.stamp_ns - self.last_kept_ns < spacing_ns:
+                self.frame_ready_wall.pop(frame.stamp_ns, None)
+                return
+            try:  # keyframes are decoded at once (2 Hz), so bad images are counted even during warm-up
+                self.runner.decode(frame, self.infos, self.p.image_transport == "raw")
+            except InputRejected as exc:
+                self._reject(exc, self._camera_of(exc))
+                self.frame_ready_wall.pop(frame.stamp_ns, None)
+                return
+        try:
+            self.history.add(frame)
+        except InputRejected as exc:
+            self._reject(exc)
+            return
+        self.last_kept_ns = frame.stamp_ns
+        if self.p.inference_trigger == "keyframe":
+            self._trigger_locked()
+
+    # --- inference -----------------------------------------------------------------------------------
+    def _trigger(self) -> None:
+        with self.lock:
+            self._trigger_locked()
+
+    def _trigger_locked(self) -> None:
+        if self._work_pending:
+            self.rejected[RejectReason.INFERENCE_BUSY] += 1
+        self._work_pending = True
+        self._wake.notify()
+
+    def _work_loop(self) -> None:
+        while True:
+            with self.lock:
+                while not self._work_pending and not self._stopping:
+                    self._wake.wait(timeout=0.5)
+                if self._stopping:
+                    return
+                self._work_pending = False
+                frames = self.history.select()
+                if frames is None or frames[-1].stamp_ns == self._last_inferred_ns:
+                    continue
+                self._last_inferred_ns = frames[-1].stamp_ns
+                ready = self.frame_ready_wall.get(frames[-1].stamp_ns, time.monotonic())
+                cam_to_ego = self.cam_to_ego.copy()
+                infos = list(self.infos)
+            try:
+                self._infer_and_publish(frames, cam_to_ego, infos, ready)
+            except InputRejected as exc:
+                with self.lock:
+                    self._reject(exc, self._camera_of(exc))
+                    self._drop_frames(frames)
+            except Exception as exc:  # the node must keep running; the failure is counted and logged
+                with self.lock:
+                    self.rejected[RejectReason.INFERENCE_FAILED] += 1
+                self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
+
+    def _camera_of(self, exc: InputRejected) -> int | None:
+        if exc.detail.startswith("camera "):
+            return int(exc.detail.split()[1].rstrip(":"))
+        return None
+
+    def _drop_frames(self, frames: list[SyncedFrame]) -> None:
+        """Remove frames that failed to decode from the history. Lock held."""
+        bad = [f for f in frames if "images" not in f.cache]
+        for f in bad[:1]:  # the first undecodable one (decoding stops there)
+            if f in self.history.frames:
+                self.history.frames.remove(f)
+
+    def _infer_and_publish(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray,
+                           infos: list, ready_wall: float) -> None:
+        raw = self.p.image_transport == "raw"
+        for f in frames:
+            self.runner.decode(f, infos, raw)
+        forecast = self.runner.forecast(frames, cam_to_ego)
+        with self.lock:
+            self.forecast = forecast
+        header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
+        clouds = self.runner.occupancy(forecast, list(self.p.horizons), self.p.min_probability)
+        for pub, (centres, labels, prob) in zip(self.cloud_pubs, clouds):
+            pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
+        latency = time.monotonic() - ready_wall
+        plan_times = [k * self.cfg.frame_dt for k in range(self.cfg.num_waypoints + 1)]
+        poses = np.array([self.runner.plan_pose(forecast, t) for t in plan_times])
+        self.plan_pub.publish(conv.plan_path(header, poses))
+        if self.world_pub is not None:
+            self.world_pub.publish(conv.gaussian_world_msg(header, forecast.world, forecast.horizon))
+        if self.marker_pub is not None:
+            self.marker_pub.publish(conv.gaussian_markers(header, forecast.world, self.p.max_markers))
+        with self.lock:
+            self.inferences += 1
+            self.latencies = (self.latencies + [latency])[-50:]
+            for stamp in [s for s in self.frame_ready_wall if s <= forecast.observation_ns]:
+                del self.frame_ready_wall[stamp]
+
+    # --- service ---------------------------------------------------------------------------------------
+    def _on_query(self, request, response):
+        with self.lock:
+            forecast = self.forecast
+        response.success = False
+        if forecast is None:
+            response.message = "no world yet: no forecast has been made (waiting for synchronised camera frames " \
+                               "and odometry)"
+            return response
+        if request.use_absolute_stamp:
+            t = (conv.stamp_to_ns(request.stamp) - forecast.observation_ns) / NS
+        else:
+            t = float(request.time_from_observation)
+        if not math.isfinite(t) or t < 0.0 or t > forecast.horizon + 1e-9:
+            response.message = (f"time {t:.3f} s after the observation is outside the forecast horizon "
+                                 f"[0, {forecast.horizon}] s")
+            return response
+        classes = [int(c) for c in request.classes]
+        bad = [c for c in classes if not 0 <= c <= 16]
+        if bad:
+            response.message = f"bad class index {bad}: classes must be Occ3D indices 0..16"
+            return response
+        min_p = float(request.min_probability) or self.p.min_probability
+        if not 0.0 < min_p <= 1.0:
+            response.message = f"min_probability {min_p} must be in (0, 1]"
+            return response
+        (centres, labels, prob), = self.runner.occupancy(forecast, [t], min_p, classes or None)
+        header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
+        response.occupancy = conv.occupancy_cloud(header, centres, labels, prob)
+        response.planned_pose = conv.pose_stamped(header, *self.runner.plan_pose(forecast, t))
+        response.observation_stamp = header.stamp
+        response.stamp = conv.ns_to_stamp(forecast.observation_ns + int(round(t * NS)))
+        response.time_from_observation = t
+        response.success = True
+        response.message = ""
+        return response
+
+    # --- diagnostics -----------------------------------------------------------------------------------
+    def stale_cameras(self) -> list[str]:
+        """Cameras without a message for ``camera_timeout`` seconds (wall clock)."""
+        now = time.monotonic()
+        out = []
+        for cam, last in enumerate(self.last_receipt):
+            ref = self.started if last is None else last
+            if now - ref > self.p.camera_timeout:
+                out.append(self.camera_names[cam])
+        return out
+
+    def _publish_diagnostics(self) -> None:
+        with self.lock:
+            stale = self.stale_cameras()
+            rejected = dict(self.rejected)
+            by_camera = dict(self.rejected_by_camera)
+            lat = list(self.latencies)
+            values = {
+                "inferences": str(self.inferences),
+                "history_frames": str(len(self.history)),
+                "history_resets": str(self.resets),
+                "world_observation_stamp": "" if self.forecast is None else f"{self.forecast.observation_ns / NS:.9f}",
+                "last_latency_ms": f"{lat[-1] * 1e3:.1f}" if lat else "",
+                "mean_latency_ms": f"{sum(lat) / len(lat) * 1e3:.1f}" if lat else "",
+                "stale_cameras": ",".join(stale),
+                "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
+            }
+        for reason in RejectReason:
+            values[f"rejected.{reason.value}"] = str(rejected.get(reason, 0))
+        level, message = DiagnosticStatus.OK, "running"
+        if stale:
+            level, message = DiagnosticStatus.WARN, f"no inference possible: stale cameras {', '.join(stale)}"
+        elif sum(rejected.values()):
+            level, message = DiagnosticStatus.WARN, "some inputs rejected: " + ", ".join(
+                f"{r.value}={c}" for r, c in rejected.items() if c)
+        statuses = [DiagnosticStatus(level=level, name="gem_node: pipeline", message=message, hardware_id="gem_node",
+                                     values=[KeyValue(key=k, value=v) for k, v in values.items()])]
+        for cam, name in enumerate(self.camera_names):
+            cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}
+            is_stale = name in stale
+            statuses.append(DiagnosticStatus(
+                level=DiagnosticStatus.WARN if (is_stale or cam_counts) else DiagnosticStatus.OK,
+                name=f"gem_node: camera {name}", hardware_id=name,
+                message="stale: no messages" if is_stale else ("rejected inputs" if cam_counts else "ok"),
+                values=[KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in cam_counts.items()]
+                + [KeyValue(key="stale", value=str(is_stale).lower())]))
+        self.diag_pub.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()), status=statuses))
+
+    # --- shutdown --------------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the inference worker (waits for a running inference to finish)."""
+        with self.lock:
+            self._stopping = True
+            self._wake.notify_all()
+        self._worker.join(timeout=10.0)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``gem_node``: returns 0 on a clean shutdown, 2 on bad parameters or checkpoint."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = GemNode()
+        except (ParameterError, ValueError, FileNotFoundError) as exc:
+            print(f"gem_node: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=3)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            executor.shutdown(timeout_sec=1.0)
+        return 0
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,329 @@
+"""Every parameter of ``gem_node``: declared in one place (:func:`declare_node_params`), validated, and
+mapped into gem_core's :class:`~gem_core.config.ModelConfig` in one place (:func:`model_config`).
+
+Defaults live here and in ``gem_ros/config/gem_node.yaml`` (the same values; ``tests/test_node_params.py``
+checks that they agree). Topic defaults follow the project's conventions (``bags/topics.py``), so a
+converted bag plays straight into the node.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from gem_core.config import PRESETS, GridConfig, ModelConfig
+
+CAMERA_CHANNELS: tuple[str, ...] = (
+    "cam_front", "cam_front_right", "cam_front_left", "cam_back", "cam_back_left", "cam_back_right",
+)
+"""Camera channels in the model's camera order (nuScenes order, lower case = ROS frame ids)."""
+
+IMAGE_TRANSPORTS = ("compressed", "raw")
+INFERENCE_TRIGGERS = ("keyframe", "fixed_rate")
+DEVICES = ("cpu", "cuda")
+SPLAT_BACKENDS = ("auto", "cpp", "torch")
+
+
+class ParameterError(ValueError):
+    """A parameter value that the node cannot run with; the message names the parameter."""
+
+
+def _nominal_extrinsics() -> list[float]:
+    """The synthetic (nuScenes-like) rig of ``gem_core.data.synth.rig``: per camera (x, y, z, qx, qy, qz, qw),
+    base_link -> camera optical frame (x right, y down, z forward).
+
+    Used only for cameras whose transform /tf_static does not provide.
+    """
+    from gem_core.data.synth.rig import make_cameras, rotmat_to_quat_wxyz
+
+    out: list[float] = []
+    for cam in make_cameras(1600, 900):
+        w, x, y, z = rotmat_to_quat_wxyz(cam.cam_to_ego[:3, :3])
+        out += [float(v) for v in cam.cam_to_ego[:3, 3]] + [x, y, z, w]
+    return out
+
+
+# name: (default, description). The order is the order of declaration (and of the YAML file).
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "camera_topics": ([f"/{c}/image_raw/compressed" for c in CAMERA_CHANNELS],
+                      "Camera image topics, one per camera in the model's camera order (front, front_right, "
+                      "front_left, back, back_left, back_right). CompressedImage or Image per image_transport."),
+    "camera_info_topics": ([f"/{c}/camera_info" for c in CAMERA_CHANNELS],
+                           "sensor_msgs/CameraInfo topics, same order as camera_topics (K of the source image)."),
+    "camera_frames": (list(CAMERA_CHANNELS),
+                      "TF frame ids of the cameras (optical frames), same order as camera_topics; looked up "
+                      "on /tf_static as base_frame -> camera frame."),
+    "camera_extrinsics": (_nominal_extrinsics(),
+                          "Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, "
+                          "qz, qw) in camera order; replaced per camera by /tf_static when it arrives."),
+    "image_transport": ("compressed", "'compressed' (sensor_msgs/CompressedImage, JPEG/PNG) or 'raw' "
+                                      "(sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8)."),
+    "odom_topic": ("/odom", "nav_msgs/Odometry topic: pose of base_frame in the odom frame."),
+    "odom_tolerance": (0.25, "s: the odometry sample nearest to a frame's stamp must be at most this far away."),
+    "checkpoint": ("", "GEM checkpoint (.pt from gem-train). Empty = randomly initialised model (outputs are "
+                       "meaningless; a warning is logged)."),
+    "preset": ("SMALL", "Model configuration preset: " + ", ".join(PRESETS) + "."),
+    "model_num_gaussians": (0, "Override of the preset's number of Gaussians Q (0 = preset value)."),
+    "model_image_size": ([0, 0], "Override of the preset's network input size [H, W] pixels ([0, 0] = preset)."),
+    "device": ("cpu", "Torch device: 'cpu' or 'cuda' (optionally 'cuda:N')."),
+    "splat_backend": ("auto", "gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), "
+                              "'cpp' or 'torch'. The kernel is compiled (once) at start-up."),
+    "output_grid": ([0.0], "Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, "
+                           "z_max, voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A "
+                           "smaller or coarser grid makes splatting cheaper."),
+    "num_threads": (0, "torch.set_num_threads for CPU inference (0 = torch's default)."),
+    "horizons": ([0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
+                 "s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside "
+                 "(0, model horizon]."),
+    "inference_trigger": ("keyframe", "'keyframe': run on each synchronised keyframe (keyframe_rate, on the "
+                                      "camera stamps); 'fixed_rate': run at inference_rate Hz (wall clock) on "
+                                      "the newest synchronised frame."),
+    "keyframe_rate": (2.0, "Hz of keyframes on the camera stamps (the model's history spacing is 1 / frame_dt)."),
+    "inference_rate": (2.0, "Hz of the wall-clock timer when inference_trigger is 'fixed_rate'."),
+    "base_frame": ("base_link", "Ego frame id: output clouds, plan and markers are in it."),
+    "odom_frame": ("odom", "Frame id of the odometry pose (informational)."),
+    "sync_tolerance": (0.05, "s: the 6 camera stamps of a synchronised frame span at most this."),
+    "history_length": (2.0, "s of history kept (frames older than newest - history_length are dropped); must "
+                            "cover the model's (num_history - 1) * frame_dt."),
+    "history_tolerance": (0.1, "s: a history frame may be this far from its ideal time newest - k * frame_dt."),
+    "min_probability": (0.5, "Occupancy probability threshold of the published clouds and the default of the "
+                             "query service."),
+    "publish_gaussians": (True, "Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference."),
+    "publish_markers": (True, "Publish ~/gaussian_markers (visualization_msgs/MarkerArray)."),
+    "max_markers": (500, "Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each)."),
+    "camera_timeout": (1.0, "s (wall clock) without a message before a camera is reported stale."),
+    "time_jump_threshold": (1.0, "s: a stamp this far behind the newest one seen is a time jump backwards "
+                                 "(e.g. a bag loop): the history is reset."),
+    "diagnostics_period": (1.0, "s between /diagnostics messages."),
+}
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    """The node's validated parameters (names as in :data:`PARAMETERS`)."""
+
+    camera_topics: tuple[str, ...]
+    camera_info_topics: tuple[str, ...]
+    camera_frames: tuple[str, ...]
+    camera_extrinsics: tuple[float, ...]
+    image_transport: str
+    odom_topic: str
+    odom_tolerance: float
+    checkpoint: str
+    preset: str
+    model_num_gaussians: int
+    model_image_size: tuple[int, ...]
+    device: str
+    splat_backend: str
+    output_grid: tuple[float, ...]
+    num_threads: int
+    horizons: tuple[float, ...]
+    inference_trigger: str
+    keyframe_rate: float
+    inference_rate: float
+    base_frame: str
+    odom_frame: str
+    sync_tolerance: float
+    history_length: float
+    history_tolerance: float
+    min_probability: float
+    publish_gaussians: bool
+    publish_markers: bool
+    max_markers: int
+    camera_timeout: float
+    time_jump_threshold: float
+    diagnostics_period: float
+
+
+def _parameter_type(default: object) -> Parameter.Type:
+    if isinstance(default, bool):
+        return Parameter.Type.BOOL
+    if isinstance(default, int):
+        return Parameter.Type.INTEGER
+    if isinstance(default, float):
+        return Parameter.Type.DOUBLE
+    if isinstance(default, str):
+        return Parameter.Type.STRING
+    if isinstance(default, list) and default and isinstance(default[0], str):
+        return Parameter.Type.STRING_ARRAY
+    if isinstance(default, list) and default and isinstance(default[0], int) and not isinstance(default[0], bool):
+        return Parameter.Type.INTEGER_ARRAY
+    return Parameter.Type.DOUBLE_ARRAY
+
+
+def declare_node_params(node: Node) -> NodeParams:
+    """Declare every parameter on ``node`` (with descriptions), read and validate them.
+
+    Integer values given for double parameters (``-p sync_tolerance:=1``) are accepted.
+
+    Raises:
+        ParameterError: a value the node cannot run with, naming the parameter.
+    """
+    values: dict[str, object] = {}
+    for name, (default, description) in PARAMETERS.items():
+        ptype = _parameter_type(default)
+        # Doubles accept integer overrides (``-p sync_tolerance:=1``): dynamic typing, checked in _coerce.
+        descriptor = ParameterDescriptor(description=description, read_only=True,
+                                         dynamic_typing=ptype in (Parameter.Type.DOUBLE, Parameter.Type.DOUBLE_ARRAY))
+        try:
+            param = node.declare_parameter(name, default, descriptor)
+        except Exception as exc:  # rclpy raises several types (InvalidParameterTypeException, ...)
+            raise ParameterError(f"parameter '{name}': {exc}") from exc
+        values[name] = _coerce(name, param.value, default)
+    return validate(values)
+
+
+def _coerce(name: str, value: object, default: object) -> object:
+    """Accept ints for doubles (and int arrays for double arrays); reject other type changes."""
+    if isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif isinstance(default, list) and default and isinstance(default[0], float):
+        try:
+            seq = list(value)  # type: ignore[call-overload]
+        except TypeError:
+            seq = None
+        if seq is not None and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in seq):
+            return [float(v) for v in seq]
+    elif isinstance(default, list):
+        try:
+            return list(value)  # type: ignore[call-overload]
+        except TypeError:
+            pass
+    elif type(value) is type(default):
+        return value
+    if isinstance(default, list) and isinstance(value, list):
+        return value
+    raise ParameterError(f"parameter '{name}' must be of the type of its default {default!r}, got {value!r}")
+
+
+def validate(values: dict[str, object]) -> NodeParams:
+    """Check parameter values (a dict keyed like :data:`PARAMETERS`) and build :class:`NodeParams`.
+
+    Raises:
+        ParameterError: naming the parameter and the reason.
+    """
+    v = dict(values)
+    preset = str(v["preset"])
+    if preset not in PRESETS:
+        raise ParameterError(f"parameter 'preset' must be one of {', '.join(PRESETS)}, got {preset!r}")
+    num_cameras = PRESETS[preset].num_cameras
+    for key in ("camera_topics", "camera_info_topics", "camera_frames"):
+        seq = list(v[key])  # type: ignore[call-overload]
+        if len(seq) != num_cameras:
+            raise ParameterError(f"parameter '{key}' must name {num_cameras} cameras (the model's camera count, "
+                                 f"order front, front_right, front_left, back, back_left, back_right), "
+                                 f"got {len(seq)}: {seq}")
+        if any(not s for s in seq):
+            raise ParameterError(f"parameter '{key}' has an empty entry: {seq}")
+    if len(set(v["camera_topics"])) != num_cameras:  # type: ignore[arg-type]
+        raise ParameterError(f"parameter 'camera_topics' names a topic twice: {list(v['camera_topics'])}")  # type: ignore[call-overload]
+    ext = list(v["camera_extrinsics"])  # type: ignore[call-overload]
+    if len(ext) != 7 * num_cameras or not all(math.isfinite(x) for x in ext):
+        raise ParameterError(f"parameter 'camera_extrinsics' must hold 7 finite numbers per camera "
+                             f"(x, y, z, qx, qy, qz, qw) = {7 * num_cameras} values, got {len(ext)}")
+    for i in range(num_cameras):
+        if math.sqrt(sum(q * q for q in ext[7 * i + 3: 7 * i + 7])) < 1e-6:
+            raise ParameterError(f"parameter 'camera_extrinsics': camera {i} has a zero quaternion")
+    if v["image_transport"] not in IMAGE_TRANSPORTS:
+        raise ParameterError(f"parameter 'image_transport' must be one of {IMAGE_TRANSPORTS}, "
+                             f"got {v['image_transport']!r}")
+    if v["inference_trigger"] not in INFERENCE_TRIGGERS:
+        raise ParameterError(f"parameter 'inference_trigger' must be one of {INFERENCE_TRIGGERS}, "
+                             f"got {v['inference_trigger']!r}")
+    if v["splat_backend"] not in SPLAT_BACKENDS:
+        raise ParameterError(f"parameter 'splat_backend' must be one of {SPLAT_BACKENDS}, got {v['splat_backend']!r}")
+    device = str(v["device"])
+    if device.split(":")[0] not in DEVICES:
+        raise ParameterError(f"parameter 'device' must be 'cpu' or 'cuda[:N]', got {device!r}")
+    if device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise ParameterError(f"parameter 'device' is {device!r} but torch sees no CUDA device")
+    for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
+                "history_tolerance", "camera_timeout", "time_jump_threshold", "diagnostics_period"):
+        x = float(v[key])  # type: ignore[arg-type]
+        if not (math.isfinite(x) and x > 0):
+            raise ParameterError(f"parameter '{key}' must be a positive finite number, got {v[key]!r}")
+    p = float(v["min_probability"])  # type: ignore[arg-type]
+    if not 0.0 < p <= 1.0:
+        raise ParameterError(f"parameter 'min_probability' must be in (0, 1], got {p}")
+    for key in ("max_markers", "model_num_gaussians", "num_threads"):
+        if int(v[key]) < 0:  # type: ignore[call-overload]
+            raise ParameterError(f"parameter '{key}' must be >= 0, got {v[key]}")
+    size = [int(x) for x in v["model_image_size"]]  # type: ignore[union-attr]
+    if len(size) != 2 or (size != [0, 0] and min(size) < 32):
+        raise ParameterError(f"parameter 'model_image_size' must be [H, W] with H, W >= 32 (or [0, 0] for the "
+                             f"preset's), got {size}")
+    if not v["base_frame"]:
+        raise ParameterError("parameter 'base_frame' must not be empty")
+
+    params = NodeParams(**{k: tuple(x) if isinstance(x, list) else x for k, x in v.items()})  # type: ignore[arg-type]
+    cfg = model_config(params)  # raises ParameterError for overrides the model rejects
+    horizons = list(params.horizons)
+    if not horizons:
+        raise ParameterError("parameter 'horizons' must list at least one forecast time")
+    for h in horizons:
+        if not (math.isfinite(h) and 0.0 < h <= cfg.horizon + 1e-9):
+            raise ParameterError(f"parameter 'horizons' value {h} s is outside the model's forecast horizon "
+                                 f"(0, {cfg.horizon}] s (preset {preset})")
+    names = [horizon_topic_suffix(h) for h in horizons]
+    if len(set(names)) != len(names):
+        raise ParameterError(f"parameter 'horizons' has values that round to the same millisecond: {horizons}")
+    output_grid(params)  # raises ParameterError
+    if params.history_length + params.history_tolerance < cfg.history_span:
+        raise ParameterError(f"parameter 'history_length' {params.history_length} s is shorter than the model's "
+                             f"history ({cfg.num_history} frames, {cfg.history_span} s)")
+    if params.sync_tolerance >= cfg.frame_dt / 2:
+        raise ParameterError(f"parameter 'sync_tolerance' {params.sync_tolerance} s must be below half the "
+                             f"keyframe spacing ({cfg.frame_dt / 2} s)")
+    return params
+
+
+def model_config(params: NodeParams) -> ModelConfig:
+    """The gem_core model configuration the node runs: the preset with the node's overrides.
+
+    Raises:
+        ParameterError: the overrides make an invalid ModelConfig (the message of gem_core's check).
+    """
+    cfg = PRESETS[params.preset]
+    changes: dict[str, object] = {}
+    if params.model_num_gaussians:
+        changes["num_gaussians"] = int(params.model_num_gaussians)
+    if tuple(params.model_image_size) != (0, 0):
+        changes["image_size"] = (int(params.model_image_size[0]), int(params.model_image_size[1]))
+    try:
+        return replace(cfg, **changes) if changes else cfg
+    except ValueError as exc:
+        raise ParameterError(f"parameters model_num_gaussians / model_image_size: {exc}") from exc
+
+
+def output_grid(params: NodeParams) -> GridConfig:
+    """The grid the node splats into: parameter 'output_grid', or the model's grid.
+
+    Raises:
+        ParameterError: not 7 numbers, or a grid gem_core rejects.
+    """
+    g = [float(x) for x in params.output_grid]
+    if g == [0.0]:
+        return model_config(params).grid
+    if len(g) != 7:
+        raise ParameterError(f"parameter 'output_grid' must be [x_min, x_max, y_min, y_max, z_min, z_max, voxel_size] "
+                             f"or [0.0], got {g}")
+    try:
+        return GridConfig(x_range=(g[0], g[1]), y_range=(g[2], g[3]), z_range=(g[4], g[5]), voxel_size=g[6])
+    except ValueError as exc:
+        raise ParameterError(f"parameter 'output_grid': {exc}") from exc
+
+
+def horizon_topic_suffix(horizon_s: float) -> str:
+    """``0.5 -> "t0500ms"``: the per-horizon occupancy topic name (whole milliseconds)."""
+    return f"t{int(round(horizon_s * 1000)):04d}ms"
+
+
+__all__ = ["CAMERA_CHANNELS", "PARAMETERS", "NodeParams", "ParameterError", "declare_node_params", "validate",
+           "model_config", "output_grid", "horizon_topic_suffix"]

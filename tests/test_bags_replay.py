@@ -1,0 +1,152 @@
+"""gem-replay into a live rclpy subscriber (separate processes, private ROS domain): timing, QoS, loop, Ctrl-C."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bags.convert_nuscenes import main as convert_main
+from test_bags_fixture import VERSION, write_nuscenes_fixture
+
+REPO = Path(__file__).resolve().parents[1]
+
+SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, DurabilityPolicy, ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import CompressedImage, CameraInfo
+    try:
+        from tf2_msgs.msg import TFMessage
+    except ImportError:  # tf2_msgs is not on PyPI; gem-replay skips /tf and /tf_static then
+        TFMessage = None
+    from rosgraph_msgs.msg import Clock
+
+    out_path, duration = sys.argv[1], float(sys.argv[2])
+    rclpy.init()
+    node = Node("bag_replay_probe")
+    got = {"image": [], "info": [], "tf_static": [], "clock": []}
+
+    def stamp(s):
+        return s.sec * 1_000_000_000 + s.nanosec
+
+    node.create_subscription(CompressedImage, "/cam_front/image_raw/compressed",
+                             lambda m: got["image"].append((stamp(m.header.stamp), time.monotonic())),
+                             qos_profile_sensor_data)
+    node.create_subscription(CameraInfo, "/cam_front/camera_info",
+                             lambda m: got["info"].append((stamp(m.header.stamp), time.monotonic())), 10)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    if TFMessage is not None:
+        node.create_subscription(TFMessage, "/tf_static",
+                                 lambda m: got["tf_static"].append(sorted(t.child_frame_id for t in m.transforms)),
+                                 latched)
+    node.create_subscription(Clock, "/clock", lambda m: got["clock"].append(stamp(m.clock)), 10)
+    print("ready", flush=True)
+    end = time.monotonic() + duration
+    while time.monotonic() < end:
+        rclpy.spin_once(node, timeout_sec=0.01)
+    json.dump(got, open(out_path, "w"))
+    node.destroy_node()
+    rclpy.shutdown()
+""")
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = write_nuscenes_fixture(tmp_path_factory.mktemp("ns"), duration_s=2.0, with_lidar=False, with_occ3d=False)
+    out = tmp_path_factory.mktemp("bags")
+    assert convert_main([str(root), "--version", VERSION, "--out", str(out), "--quiet"]) == 0
+    return out / "scene-0001"
+
+
+def ros_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(random.randint(100, 200))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def start_probe(tmp_path: Path, env: dict[str, str], duration: float) -> tuple[subprocess.Popen, Path]:
+    script = tmp_path / "probe.py"
+    script.write_text(SUBSCRIBER)
+    out = tmp_path / "probe.json"
+    proc = subprocess.Popen([sys.executable, str(script), str(out), str(duration)], env=env, stdout=subprocess.PIPE,
+                            text=True)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    return proc, out
+
+
+def replay_cmd(bag: Path, *args: str) -> list[str]:
+    return [sys.executable, "-m", "bags.replay", str(bag), "--delay", "1.0", *args]
+
+
+def rate_ratio(received: list[list[float]]) -> float:
+    """(wall time between first and last received) / (stamp time between them), over one pass."""
+    stamps = np.array([r[0] for r in received], dtype=np.float64) * 1e-9
+    walls = np.array([r[1] for r in received])
+    return (walls[-1] - walls[0]) / (stamps[-1] - stamps[0])
+
+
+def test_replay_timing_and_latched_tf_static(bag: Path, tmp_path: Path) -> None:
+    env = ros_env()
+    probe, out = start_probe(tmp_path, env, duration=6.5)
+    replay = subprocess.run(replay_cmd(bag, "--clock"), env=env, cwd=REPO, capture_output=True, text=True,
+                            timeout=30)
+    assert replay.returncode == 0, replay.stderr
+    probe.wait(timeout=30)
+    got = json.loads(out.read_text())
+    assert len(got["image"]) >= 20, "too few camera messages received"
+    ratio = rate_ratio(got["image"])
+    print(f"replay timing ratio at --rate 1: {ratio:.3f} over {len(got['image'])} images")
+    assert 0.9 <= ratio <= 1.1
+    assert [s for s, _ in got["image"]] == sorted(s for s, _ in got["image"])  # stamps as recorded
+    if importlib.util.find_spec("tf2_msgs") is not None:
+        assert got["tf_static"] and "cam_front" in got["tf_static"][0]  # latched, received after discovery
+    else:
+        assert "skipping /tf_static" in replay.stderr and "tf2_msgs" in replay.stderr
+    assert got["clock"] and got["clock"] == sorted(got["clock"])
+    assert rate_ratio(got["info"]) == pytest.approx(ratio, rel=0.1)
+
+
+def test_replay_fast_loop_and_ctrl_c(bag: Path, tmp_path: Path) -> None:
+    env = ros_env()
+    probe, out = start_probe(tmp_path, env, duration=5.5)
+    replay = subprocess.Popen(replay_cmd(bag, "--rate", "2", "--loop", "--topics", "/cam_front/image_raw/compressed"),
+                              env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.5)  # 1 s delay + more than two passes of the 2 s bag at 2x
+    replay.send_signal(signal.SIGINT)
+    _, err = replay.communicate(timeout=10)
+    assert replay.returncode == 0, err
+    assert "Traceback" not in err
+    probe.wait(timeout=30)
+    got = json.loads(out.read_text())
+    stamps = [s for s, _ in got["image"]]
+    jumps = [i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]]
+    assert jumps, "the loop did not start over"
+    first_pass = got["image"][: jumps[0]]
+    ratio = rate_ratio(first_pass)
+    print(f"replay timing ratio at --rate 2: {ratio:.3f} (expected 0.5)")
+    assert 0.45 <= ratio <= 0.55
+    assert got["info"] == [] and got["clock"] == []  # --topics filtered, no --clock
+
+
+def test_replay_bad_input(bag: Path, tmp_path: Path) -> None:
+    env = ros_env()
+    res = subprocess.run([sys.executable, "-m", "bags.replay", str(tmp_path / "nope")], env=env, cwd=REPO,
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 1 and "not a rosbag2 folder" in res.stderr
+    res = subprocess.run([sys.executable, "-m", "bags.replay", str(bag), "--topics", "/nope"], env=env, cwd=REPO,
+                         capture_output=True, text=True, timeout=30)
+    assert res.returncode == 1 and "/nope" in res.stderr

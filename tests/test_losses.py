@@ -1,0 +1,165 @@
+"""Losses: hand cases, the Lovász fast path against the level-set reference, gradients."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from gem_core.classes import FREE, NUM_CLASSES
+from gem_core.config import TrainConfig
+from gem_core.losses import (
+    coarsen_labels,
+    gem_loss,
+    jaccard_loss_of_set,
+    lovasz_softmax,
+    lovasz_softmax_reference,
+    occupancy_cross_entropy,
+    planning_mse,
+)
+
+
+def _random_probs(shape, c, seed, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    logits = torch.randn(*shape, c, generator=g, dtype=dtype) * 2
+    return logits.softmax(-1)
+
+
+def test_cross_entropy_hand_case():
+    probs = torch.tensor([[0.5, 0.5], [0.9, 0.1], [0.2, 0.8]], dtype=torch.float64)
+    labels = torch.tensor([0, 1, 1])
+    expected = -(math.log(0.5) + math.log(0.1) + math.log(0.8)) / 3
+    assert occupancy_cross_entropy(probs, labels).item() == pytest.approx(expected)
+    mask = torch.tensor([True, False, True])
+    assert occupancy_cross_entropy(probs, labels, mask).item() == pytest.approx(-(math.log(0.5) + math.log(0.8)) / 2)
+    # eps clamp: a zero probability gives -log(eps), not inf.
+    zero = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    assert occupancy_cross_entropy(zero, torch.tensor([1]), eps=1e-6).item() == pytest.approx(-math.log(1e-6))
+
+
+def test_cross_entropy_empty_mask_is_zero_and_differentiable():
+    probs = _random_probs((4,), 3, 0).requires_grad_()
+    loss = occupancy_cross_entropy(probs, torch.zeros(4, dtype=torch.long), torch.zeros(4, dtype=torch.bool))
+    loss.backward()
+    assert loss.item() == 0.0 and probs.grad is not None
+
+
+def test_jaccard_of_set_hand_values():
+    fg = torch.tensor([True, True, False, False])
+    assert jaccard_loss_of_set(torch.tensor([False] * 4), fg) == 0.0
+    # M = {0}: fg \ M = {1}, fg ∪ M = {0, 1} -> 1 - 1/2.
+    assert jaccard_loss_of_set(torch.tensor([True, False, False, False]), fg) == pytest.approx(0.5)
+    # M = {2}: fg \ M = {0, 1}, fg ∪ M = {0, 1, 2} -> 1 - 2/3.
+    assert jaccard_loss_of_set(torch.tensor([False, False, True, False]), fg) == pytest.approx(1 / 3)
+
+
+def test_lovasz_known_values():
+    # Perfect one-hot predictions: zero loss.
+    labels = torch.tensor([0, 1, 2, 1])
+    perfect = torch.nn.functional.one_hot(labels, 3).double()
+    assert lovasz_softmax(perfect, labels).item() == pytest.approx(0.0)
+    # Completely wrong one-hot predictions: every present class loses Δ_J(everything) = 1.
+    wrong = torch.nn.functional.one_hot((labels + 1) % 3, 3).double()
+    assert lovasz_softmax(wrong, labels).item() == pytest.approx(1.0)
+    # Two voxels, two classes, hand-computed. labels [0, 1]; p = [[0.8, 0.2], [0.4, 0.6]].
+    # class 0: errors (0.2, 0.4); sorted desc: voxel1 (0.4, fg=0), voxel0 (0.2, fg=1).
+    #   Δ({1}) = 1 - 1/2 = 0.5, Δ({1, 0}) = 1 - 0/2 = 1 -> loss = 0.4·0.5 + 0.2·0.5 = 0.3
+    # class 1: errors (0.2, 0.4) on voxels (0 fg=0, 1 fg=1); sorted: voxel1 (0.4, fg=1), voxel0 (0.2, fg=0)
+    #   Δ({1}) = 1 - 0/1 = 1, Δ({1, 0}) = 1 -> loss = 0.4·1 + 0.2·0 = 0.4
+    p = torch.tensor([[0.8, 0.2], [0.4, 0.6]], dtype=torch.float64)
+    assert lovasz_softmax(p, torch.tensor([0, 1])).item() == pytest.approx((0.3 + 0.4) / 2)
+    assert lovasz_softmax_reference(p, torch.tensor([0, 1])).item() == pytest.approx((0.3 + 0.4) / 2)
+
+
+def test_lovasz_extension_matches_set_function_on_vertices():
+    """On 0/1 error vectors the Lovász extension equals Δ_J itself (brute force over all 2^5 subsets).
+
+    Two classes: the errors |fg − p_c| are the same vector m for both columns, so the loss is the mean
+    of Δ_J(M; fg_0) and Δ_J(M; fg_1) with M = {i : m_i = 1}.
+    """
+    labels = torch.tensor([0, 0, 1, 0, 1])
+    fg0, fg1 = labels == 0, labels == 1
+    for bits in itertools.product([0, 1], repeat=5):
+        m = torch.tensor(bits, dtype=torch.float64)
+        p0 = torch.where(fg0, 1 - m, m)
+        probs = torch.stack([p0, 1 - p0], -1)
+        expected = (jaccard_loss_of_set(m.bool(), fg0) + jaccard_loss_of_set(m.bool(), fg1)) / 2
+        assert lovasz_softmax(probs, labels).item() == pytest.approx(expected)
+        assert lovasz_softmax_reference(probs, labels).item() == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("shape,c,seed", [((7,), 3, 0), ((3, 4), 5, 1), ((2, 3, 3), 4, 2), ((11,), 18, 3)])
+def test_lovasz_fast_matches_reference_values_and_gradients(shape, c, seed):
+    probs = _random_probs(shape, c, seed).requires_grad_()
+    g = torch.Generator().manual_seed(seed + 100)
+    labels = torch.randint(0, c, shape, generator=g)
+    mask = torch.rand(shape, generator=g) > 0.2
+    for m in (None, mask):
+        for classes in ("present", "all"):
+            fast = lovasz_softmax(probs, labels, m, classes)
+            ref = lovasz_softmax_reference(probs, labels, m, classes)
+            torch.testing.assert_close(fast, ref)
+            (g_fast,) = torch.autograd.grad(fast, probs)
+            (g_ref,) = torch.autograd.grad(ref, probs)
+            torch.testing.assert_close(g_fast, g_ref)
+
+
+def test_lovasz_gradcheck():
+    probs = _random_probs((6,), 4, 5).requires_grad_()
+    labels = torch.tensor([0, 1, 1, 3, 2, 0])
+    assert torch.autograd.gradcheck(lambda p: lovasz_softmax(p, labels), (probs,), eps=1e-7, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda p: occupancy_cross_entropy(p, labels), (probs,), eps=1e-7, atol=1e-5)
+
+
+def test_lovasz_ignores_masked_voxels():
+    probs = _random_probs((5,), 3, 9)
+    labels = torch.tensor([0, 1, 2, 2, 1])
+    mask = torch.tensor([True, True, False, True, False])
+    torch.testing.assert_close(lovasz_softmax(probs, labels, mask), lovasz_softmax(probs[mask], labels[mask]))
+    assert lovasz_softmax(probs, labels, torch.zeros(5, dtype=torch.bool)).item() == 0.0
+
+
+def test_planning_mse_and_total_weights():
+    pred = torch.tensor([[[1.0, 0.0], [2.0, 1.0]]])
+    gt = torch.tensor([[[1.0, 1.0, 0.3], [2.0, 3.0, 0.1]]])
+    assert planning_mse(pred, gt).item() == pytest.approx((0 + 1 + 0 + 4) / 4)
+    probs = _random_probs((1, 2, 2, 2, 2), NUM_CLASSES, 4, torch.float32)
+    labels = torch.randint(0, NUM_CLASSES, (1, 2, 2, 2, 2), generator=torch.Generator().manual_seed(0))
+    mask = torch.ones_like(labels, dtype=torch.bool)
+    mask[0, 0, 0] = False
+    cfg = TrainConfig()
+    terms = gem_loss(probs, labels, mask, pred, gt, cfg)
+    expected = 6.0 * terms.ce + 1.0 * terms.lovasz + 1.0 * terms.plan
+    torch.testing.assert_close(terms.total, expected)
+    torch.testing.assert_close(terms.ce, occupancy_cross_entropy(probs, labels, mask))
+    unmasked = gem_loss(probs, labels, mask, pred, gt, TrainConfig(use_camera_mask=False))
+    torch.testing.assert_close(unmasked.ce, occupancy_cross_entropy(probs, labels))
+
+
+def test_shape_errors_are_clear():
+    with pytest.raises(ValueError, match="disagree"):
+        occupancy_cross_entropy(torch.rand(3, 4), torch.zeros(2, dtype=torch.long))
+    with pytest.raises(ValueError, match="mask"):
+        lovasz_softmax(torch.rand(3, 4), torch.zeros(3, dtype=torch.long), torch.ones(2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="waypoints"):
+        planning_mse(torch.rand(1, 6, 3), torch.rand(1, 6, 3))
+
+
+def test_coarsen_labels():
+    labels = torch.full((4, 4, 2), FREE)
+    labels[0, 0, 0] = 4
+    labels[1, 1, 1] = 4
+    labels[0, 1, 0] = 11
+    labels[3, 3, 1] = 16
+    mask = torch.zeros(4, 4, 2, dtype=torch.bool)
+    mask[2, 2, 0] = True
+    coarse, cmask = coarsen_labels(labels, mask, 2)
+    assert coarse.shape == (2, 2, 1)
+    assert coarse[0, 0, 0] == 4            # two cars beat one driveable surface, free ignored
+    assert coarse[1, 1, 0] == 16
+    assert coarse[0, 1, 0] == FREE and coarse[1, 0, 0] == FREE
+    assert cmask.tolist() == [[[False], [False]], [[False], [True]]]
+    with pytest.raises(ValueError, match="divisible"):
+        coarsen_labels(torch.zeros(3, 4, 2, dtype=torch.long), None, 2)

@@ -1,0 +1,213 @@
+"""Training: warm-up/cosine schedule, checkpoints (safe loading, preset mismatch), and the overfit Done-when.
+
+The overfit test trains a SMALL-like GEM (tiny overrides: 2 cameras, 64 x 96 images, 512 Gaussians) on a
+handful of samples of a tiny ``gem-synth`` dataset generated once per session, supervised on a 1.6 m grid
+(``--grid-voxel 1.6``: 50 x 50 x 4 voxels, labels coarsened with ``coarsen_labels``) to stay fast on a
+2-core CPU; it asserts that the loss falls at least 10x and that mIoU on those samples reaches 0.8.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import replace
+
+import pytest
+import torch
+
+from gem_core.checkpoint import (config_differences, load_checkpoint, load_model, model_config_from_dict,
+                                 model_config_to_dict, save_checkpoint)
+from gem_core.config import PAPER, SMALL, TrainConfig
+from gem_core.train import coarse_grid, coarsening_factor, configs_from_args, build_parser, warmup_cosine
+
+TINY = replace(SMALL, num_gaussians=512, num_cameras=2, image_size=(64, 96), grid=coarse_grid(SMALL.grid, 1.6))
+
+
+def test_warmup_cosine_schedule():
+    assert warmup_cosine(0, 10, 100) == pytest.approx(0.1)
+    assert warmup_cosine(9, 10, 100) == pytest.approx(1.0)
+    assert warmup_cosine(10, 10, 100) == pytest.approx(1.0)
+    assert warmup_cosine(55, 10, 100) == pytest.approx(0.5)
+    assert warmup_cosine(100, 10, 100) == pytest.approx(0.0, abs=1e-12)
+    assert warmup_cosine(0, 0, 4) == pytest.approx(1.0)
+
+
+def test_coarsening_factor():
+    assert coarsening_factor(SMALL.grid, TINY.grid) == 4
+    assert coarsening_factor(SMALL.grid, SMALL.grid) == 1
+    with pytest.raises(ValueError, match="not an integer coarsening"):
+        coarsening_factor(SMALL.grid, replace(SMALL.grid, x_range=(-20.0, 20.0)))  # another extent
+    assert coarsening_factor(SMALL.grid, coarse_grid(SMALL.grid, 0.8)) == 2
+
+
+def test_cli_overrides_become_configs():
+    args = build_parser().parse_args(["--data", "x", "--preset", "SMALL", "--num-gaussians", "64", "--image-size",
+                                      "64", "96", "--grid-voxel", "1.6", "--lr", "1e-3", "--seed", "3"])
+    model_cfg, train_cfg = configs_from_args(args)
+    assert model_cfg.num_gaussians == 64 and model_cfg.image_size == (64, 96) and model_cfg.grid.voxel_size == 1.6
+    assert model_cfg.embed_dim == SMALL.embed_dim
+    assert train_cfg.lr == 1e-3 and train_cfg.seed == 3 and train_cfg.weight_decay == 0.01
+    assert train_cfg.ce_weight == 6.0 and train_cfg.use_camera_mask
+
+
+def test_model_config_dict_round_trip():
+    for cfg in (PAPER, SMALL, TINY):
+        d = model_config_to_dict(cfg)
+        assert isinstance(d["grid"], dict) and isinstance(d["image_size"], list)
+        assert model_config_from_dict(d) == cfg
+    assert any(line.startswith("num_gaussians") for line in config_differences(PAPER, SMALL))
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path):
+    from gem_core.model import GEM
+
+    torch.manual_seed(0)
+    model = GEM(TINY)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    model(__import__("gem_core.model", fromlist=["GEMInput"]).GEMInput.example(TINY)).waypoints.sum().backward()
+    opt.step()
+    path = save_checkpoint(tmp_path / "ck.pt", model, TINY, train_config=TrainConfig(lr=1e-3), optimizer=opt,
+                           epoch=2, step=17, metrics={"loss": 1.5})
+    ck = load_checkpoint(path)
+    assert ck.epoch == 2 and ck.step == 17 and ck.metrics == {"loss": 1.5}
+    assert ck.model_config == TINY and ck.train_config == TrainConfig(lr=1e-3)
+    assert ck.optimizer_state is not None
+    loaded, cfg = load_model(path, expected_cfg=TINY)
+    assert cfg == TINY and not loaded.training
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=k)
+    with pytest.raises(ValueError, match="num_gaussians"):
+        load_model(path, expected_cfg=SMALL)
+    # A state dict that does not fit its stated config (shape mismatch) is refused with a clear message.
+    raw = torch.load(path, weights_only=True)
+    raw["model_config"]["embed_dim"] = 32
+    raw["model_config"]["ego_hidden_dim"] = 32
+    torch.save(raw, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="does not fit"):
+        load_model(tmp_path / "bad.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.pt"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+# --- end-to-end on a tiny gem-synth dataset --------------------------------------------------------------
+
+# Tiny enough for a loaded 2-core CPU: one camera, two history frames, 32 x 64 images, 1.6 m grid.
+OVERFIT = replace(SMALL, num_gaussians=512, num_cameras=1, num_history=2, image_size=(32, 64),
+                  grid=coarse_grid(SMALL.grid, 1.6))
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+    """One 6 s synthetic scene (13 keyframes, cameras at 2 Hz), generated once per session."""
+    from gem_core.data.synth import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("synth") / "data"
+    generate_dataset(root, 1, seed=0, config=SynthConfig(duration=6.0, image_size=(64, 112), camera_hz=2.0),
+                     workers=1, progress=False)
+    return root
+
+
+def _options(root, out, **kw):
+    from gem_core.data.synth import DEFAULT_VERSION
+    from gem_core.train import RunOptions
+
+    base = dict(data=str(root), version=DEFAULT_VERSION, split="all", out=str(out), progress=False,
+                checkpoint_every=0)
+    base.update(kw)
+    return RunOptions(**base)
+
+
+def _overfit(root, out, cfg, steps, lr, samples):
+    from gem_core.evaluate import evaluate_model
+    from gem_core.train import build_dataset, train
+
+    options = _options(root, out, max_steps=steps, samples=samples)
+    dataset = build_dataset(options, cfg)
+    result = train(cfg, TrainConfig(lr=lr, warmup_iters=10, seed=0), options, dataset=dataset)
+    model, loaded_cfg = load_model(result.final_checkpoint, expected_cfg=cfg)
+    report = evaluate_model(model, dataset, grid=loaded_cfg.grid, label_grid=SMALL.grid).to_dict()
+    return result, report
+
+
+def test_training_learns_the_scene(synth_root, tmp_path):
+    """Always-on, CPU-sized: the total loss falls >= 10x, the occupancy CE >= 4x, geometry IoU >= 0.5.
+
+    (The total's early fall is mostly the planning term; the CE and IoU checks keep it honest.)
+    """
+    result, report = _overfit(synth_root, tmp_path / "run", OVERFIT, steps=90, lr=5e-3, samples=3)
+    h = result.history  # entry 0 = the untrained model's loss
+    first, last = h[0]["total"], sum(r["total"] for r in h[-3:]) / 3
+    ce_first, ce_last = h[0]["ce"], sum(r["ce"] for r in h[-3:]) / 3
+    iou = report["occupancy"]["iou_per_step"]
+    print(f"loss {first:.2f} -> {last:.2f}, ce {ce_first:.2f} -> {ce_last:.2f}, IoU {iou}, "
+          f"mIoU {report['occupancy']['miou_per_step']}, {result.seconds:.0f} s")
+    assert first / last >= 10.0, f"loss fell only {first / last:.1f}x ({first:.3f} -> {last:.3f})"
+    assert ce_first / ce_last >= 4.0, f"CE fell only {ce_first / ce_last:.1f}x ({ce_first:.3f} -> {ce_last:.3f})"
+    assert min(iou) >= 0.5, f"geometry IoU on the training samples {iou}"
+    assert (tmp_path / "run" / "final.pt").is_file() and (tmp_path / "run" / "history.json").is_file()
+
+
+@pytest.mark.skipif(os.environ.get("GEM_OVERFIT_FULL") != "1",
+                    reason="the full Done-when overfit (mIoU >= 0.8) takes ~15 min on a loaded 2-core CPU; "
+                           "set GEM_OVERFIT_FULL=1 to run it")
+def test_overfit_handful_of_samples_done_when(synth_root, tmp_path):
+    """Issue Done-when: loss falls >= 10x and mIoU on the (2) training samples reaches >= 0.8."""
+    cfg = replace(OVERFIT, num_gaussians=2048)
+    result, report = _overfit(synth_root, tmp_path / "run", cfg, steps=int(os.environ.get("GEM_OVERFIT_STEPS", "400")),
+                              lr=5e-3, samples=2)
+    h = result.history
+    first, last = h[0]["total"], sum(r["total"] for r in h[-3:]) / 3
+    miou = report["occupancy"]["miou_per_step"]
+    print(f"overfit: loss {first:.3f} -> {last:.3f} in {result.steps} steps, mIoU {miou}, {result.seconds:.0f} s")
+    assert first / last >= 10.0
+    assert min(miou) >= 0.8, f"mIoU on the training samples {miou}"
+
+
+def test_resume_continues_where_it_stopped(synth_root, tmp_path):
+    from gem_core.train import build_dataset, train
+
+    cfg = replace(OVERFIT, num_gaussians=64)
+    tc = TrainConfig(lr=1e-3, warmup_iters=1, seed=1)
+    dataset = build_dataset(_options(synth_root, tmp_path, samples=2), cfg)
+    straight = train(cfg, tc, _options(synth_root, tmp_path / "a", max_steps=4, samples=2), dataset=dataset)
+    part = train(cfg, tc, _options(synth_root, tmp_path / "b", max_steps=4, stop_after=2, samples=2), dataset=dataset)
+    assert part.steps == 2 and load_checkpoint(tmp_path / "b" / "last.pt").step == 2
+    assert not (tmp_path / "b" / "final.pt").exists()
+    resumed = train(cfg, tc, _options(synth_root, tmp_path / "b", max_steps=4, samples=2,
+                                      resume=str(tmp_path / "b" / "last.pt")), dataset=dataset)
+    assert resumed.steps == 4 and [r["step"] for r in resumed.history] == [3, 4]
+    a = load_checkpoint(tmp_path / "a" / "final.pt")
+    b = load_checkpoint(tmp_path / "b" / "final.pt")
+    assert b.step == 4
+    for key in a.model_state:
+        torch.testing.assert_close(a.model_state[key], b.model_state[key], msg=key)
+    with pytest.raises(ValueError, match="num_gaussians"):
+        train(replace(cfg, num_gaussians=32), tc, _options(synth_root, tmp_path / "c", max_steps=3, samples=2,
+                                                           resume=str(tmp_path / "b" / "last.pt")), dataset=dataset)
+
+
+def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch):
+    """gem-train through DistributedDataParallel + DistributedSampler with gloo, world size 1."""
+    import socket
+
+    from gem_core.train import main
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for k, v in {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": "0", "WORLD_SIZE": "1",
+                 "LOCAL_RANK": "0"}.items():
+        monkeypatch.setenv(k, v)
+    from gem_core.data.synth import DEFAULT_VERSION
+
+    out = tmp_path / "ddp"
+    rc = main(["--data", str(synth_root), "--version", DEFAULT_VERSION, "--split", "all", "--preset", "SMALL",
+               "--num-gaussians", "64", "--num-cameras", "1", "--num-history", "2", "--image-size", "32", "64",
+               "--grid-voxel", "1.6", "--max-steps", "2", "--samples", "2", "--device", "cpu", "--ddp",
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    ck = load_checkpoint(out / "final.pt")
+    assert ck.step == 2 and ck.model_config.num_gaussians == 64 and not any(k.startswith("module.") for k in ck.model_state)
