@@ -34,6 +34,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "load_model",
+    "export_release",
 ]
 
 CHECKPOINT_FORMAT = "gem-checkpoint"
@@ -214,3 +215,58 @@ def load_model(
                          f"unexpected {unexpected[:5]}, shape mismatches {bad_shapes[:5]}")
     model.load_state_dict(ckpt.model_state, strict=True)
     return model.to(device).eval(), cfg
+
+
+def export_release(
+    src: str | Path,
+    dst: str | Path,
+    *,
+    dtype: torch.dtype = torch.float16,
+    model_config: ModelConfig | None = None,
+    metrics: dict[str, float] | None = None,
+) -> Path:
+    """Write a compact inference checkpoint: weights only, floating tensors stored as ``dtype``.
+
+    Optimiser and scheduler state are dropped; :func:`load_model` casts the weights back to the
+    network's float32 parameters. ``model_config`` replaces the stored configuration, e.g. to put a
+    model trained on a coarser supervision grid back on the Occ3D grid it is queried on (the weights do
+    not depend on the grid's voxel size, only the configuration's bookkeeping does).
+
+    Args:
+        src: a checkpoint written by :func:`save_checkpoint`.
+        dst: the release file to write (atomically).
+        dtype: storage type of floating-point tensors (float16 halves the size).
+        model_config: the configuration to store instead of the checkpoint's own; None keeps it.
+        metrics: scalar metrics to store with it (e.g. the evaluation on held-out scenes).
+
+    Returns:
+        The path written.
+    """
+    ckpt = load_checkpoint(src)
+    cfg = model_config if model_config is not None else ckpt.model_config
+    if model_config is not None:
+        from gem_core.model import GEM
+
+        shapes = {k: tuple(v.shape) for k, v in GEM(cfg).state_dict().items()}
+        stored = {k: tuple(v.shape) for k, v in ckpt.model_state.items()}
+        if shapes != stored:
+            raise ValueError(f"checkpoint {src}: its weights do not fit the configuration to export with")
+    state = {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in ckpt.model_state.items()}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": _FORMAT_VERSION,
+        "model": state,
+        "model_config": model_config_to_dict(cfg),
+        "train_config": _plain(dataclasses.asdict(ckpt.train_config)) if ckpt.train_config is not None else None,
+        "optimizer": None,
+        "scheduler": None,
+        "epoch": ckpt.epoch,
+        "step": ckpt.step,
+        "metrics": {k: float(v) for k, v in (metrics if metrics is not None else ckpt.metrics).items()},
+    }
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(dst)
+    return dst

@@ -73,6 +73,9 @@ class RunOptions:
         workers: DataLoader worker processes.
         checkpoint_every: optimiser steps between ``last.pt`` checkpoints (0 = epoch ends only).
         label_grid: the grid of the dataset's label files.
+        history_grad: backpropagate into the image backbone for every history frame (the paper). False
+            encodes the older frames without gradient and trains the backbone through the newest frame
+            only, as a streaming model sees them (cached features); about halves a CPU step.
         ddp: force a process group (and DDP) even for WORLD_SIZE = 1.
         progress: show a tqdm bar (rank 0 only).
     """
@@ -89,6 +92,7 @@ class RunOptions:
     workers: int = 0
     checkpoint_every: int = 500
     label_grid: GridConfig = OCC3D_GRID
+    history_grad: bool = True
     ddp: bool = False
     progress: bool = True
 
@@ -137,7 +141,8 @@ def supervision_targets(batch, label_grid: GridConfig, model_grid: GridConfig) -
     return labels, mask
 
 
-def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_world: bool = False):
+def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_world: bool = False,
+                          history_grad: bool = True):
     """Run the network and splat its Gaussian world at the batch's future times.
 
     Args:
@@ -145,13 +150,20 @@ def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_worl
         batch: a Batch on the model's device.
         grid: the grid to splat on.
         static_world: zero every velocity (the "motion off" baseline: primitives static in the ego frame).
+        history_grad: False encodes all but the newest frame under ``torch.no_grad`` (see RunOptions).
 
     Returns:
         (probs [B, K, X, Y, Z, 18], output): the splatted class probabilities and the GEMOutput.
     """
     from gem_core.splat import splat_to_voxels
 
-    out = model(batch)
+    features = None
+    if not history_grad and torch.is_grad_enabled():
+        core = model.module if hasattr(model, "module") else model
+        with torch.no_grad():
+            features = core.encode_history(batch.images[:, :-1])
+        features.append(core.encode(batch.images[:, -1]))
+    out = model(batch, features=features)
     world = out.world
     if static_world:
         world = without_motion(world)
@@ -171,13 +183,13 @@ def without_motion(world):
 
 
 def compute_loss(model: nn.Module, batch, train_cfg: TrainConfig, model_grid: GridConfig,
-                 label_grid: GridConfig) -> tuple[LossTerms, torch.Tensor, torch.Tensor]:
+                 label_grid: GridConfig, history_grad: bool = True) -> tuple[LossTerms, torch.Tensor, torch.Tensor]:
     """Forward pass and the GEM loss of one batch.
 
     Returns:
         (loss terms, probs [B, K, X, Y, Z, 18], labels [B, K, X, Y, Z] on the model grid).
     """
-    probs, out = predict_probabilities(model, batch, model_grid)
+    probs, out = predict_probabilities(model, batch, model_grid, history_grad=history_grad)
     labels, mask = supervision_targets(batch, label_grid, model_grid)
     terms = gem_loss(probs, labels, mask, out.waypoints, batch.future_waypoints, train_cfg)
     return terms, probs, labels
@@ -341,7 +353,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
                 break
             t0 = time.perf_counter()
             batch = batch.to(device)
-            terms, _, _ = compute_loss(net, batch, train_cfg, model_cfg.grid, options.label_grid)
+            terms, _, _ = compute_loss(net, batch, train_cfg, model_cfg.grid, options.label_grid,
+                                         history_grad=options.history_grad)
             if not torch.isfinite(terms.total):
                 raise FloatingPointError(f"non-finite loss at step {step}: {terms}")
             optimizer.zero_grad(set_to_none=True)
@@ -404,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr)")
     p.add_argument("--warmup-iters", type=int, help="warm-up steps (TrainConfig.warmup_iters)")
     p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
+    p.add_argument("--no-history-grad", action="store_true",
+                   help="train the backbone through the newest frame only (older frames encoded without gradient)")
     p.add_argument("--seed", type=int, help="TrainConfig.seed")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--out", default="runs/gem", help="output folder")
@@ -450,7 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         data=args.data, version=args.version, split=args.split, out=args.out, device=args.device,
         max_steps=args.max_steps, stop_after=args.stop_after, samples=args.samples, resume=resume,
         workers=args.workers,
-        checkpoint_every=args.checkpoint_every, ddp=args.ddp, progress=not args.no_progress,
+        checkpoint_every=args.checkpoint_every, history_grad=not args.no_history_grad, ddp=args.ddp,
+        progress=not args.no_progress,
     )
     result = train(model_cfg, train_cfg, options)
     if result.history:
