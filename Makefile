@@ -27,9 +27,11 @@ setup: $(STAMPS)/deps $(STAMPS)/build $(STAMPS)/kernels
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
-# Pinned dependencies (requirements.lock), then the wheels' build-farm paths rewritten for CMake.
-$(STAMPS)/deps: requirements.lock | $(VENV)/bin/python
-	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.lock
+# Dependencies (requirements.in) pinned to the versions of requirements.lock (a constraints file: it also
+# lists the dists that the ROS wheels carry inside them, which pip cannot install on their own), then the
+# wheels' build-farm paths rewritten for CMake.
+$(STAMPS)/deps: requirements.in requirements.lock | $(VENV)/bin/python
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.in -c requirements.lock
 	$(PY) tools/fix_ros_cmake_paths.py $(VPREFIX)
 	@mkdir -p $(STAMPS) && touch $@
 
@@ -74,7 +76,7 @@ bench: setup
 # Re-pin requirements.lock from the current venv (after changing requirements.in and installing it).
 lock:
 	( echo "# Generated from requirements.in by: make lock  (pip freeze of a working .venv). Do not edit by hand."; \
-	  $(PY) -m pip freeze --all --exclude-editable | grep -vE '^(pip|gem.ros)==' | sed 's/^torch==\(.*\)+cpu$$/torch==\1/' ) > requirements.lock
+	  $(PY) -m pip freeze --all --exclude-editable | grep -vE '^(pip|gem.ros|gem_msgs|tf2_msgs)==' | sed 's/^torch==\(.*\)+cpu$$/torch==\1/' ) > requirements.lock
 
 clean:
 	rm -rf $(VENV) build install log .build

@@ -70,6 +70,9 @@ class RunOptions:
             writing ``last.pt``; a later ``resume`` continues the same schedule. None = run to the end.
         samples: use only the first N samples (overfitting / smoke runs); None = all.
         resume: checkpoint to resume from (None = fresh start).
+        init_from: checkpoint whose weights initialise the model (fine-tuning, ablations): every tensor
+            whose name and shape match is loaded, the rest keep their initialisation; the optimiser and
+            schedule start fresh. Ignored when resuming.
         workers: DataLoader worker processes.
         checkpoint_every: optimiser steps between ``last.pt`` checkpoints (0 = epoch ends only).
         label_grid: the grid of the dataset's label files.
@@ -89,6 +92,7 @@ class RunOptions:
     stop_after: int | None = None
     samples: int | None = None
     resume: str | None = None
+    init_from: str | None = None
     workers: int = 0
     checkpoint_every: int = 500
     label_grid: GridConfig = OCC3D_GRID
@@ -300,6 +304,13 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
         optimizer, lambda s: warmup_cosine(s, train_cfg.warmup_iters, total_steps))
 
     step, start_epoch, skip_batches = 0, 0, 0
+    if options.init_from and not options.resume:
+        source = load_checkpoint(options.init_from, map_location="cpu").model_state
+        own = model.state_dict()
+        matched = {k: v for k, v in source.items() if k in own and own[k].shape == v.shape}
+        model.load_state_dict(matched, strict=False)
+        if rank == 0:
+            print(f"gem-train: initialised {len(matched)}/{len(own)} tensors from {options.init_from}", file=sys.stderr)
     if options.resume:
         ckpt = load_checkpoint(options.resume, map_location="cpu")
         if ckpt.model_config != model_cfg:
@@ -405,6 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-gaussians", type=int, help="override ModelConfig.num_gaussians")
     p.add_argument("--embed-dim", type=int, help="override ModelConfig.embed_dim")
     p.add_argument("--num-blocks", type=int, help="override ModelConfig.num_blocks")
+    p.add_argument("--velocity-mode", choices=("decoupled", "unified"), help="override ModelConfig.velocity_mode")
     p.add_argument("--num-cameras", type=int, help="override ModelConfig.num_cameras (the first N nuScenes cameras)")
     p.add_argument("--num-history", type=int, help="override ModelConfig.num_history (keyframes, newest included)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="override ModelConfig.image_size")
@@ -422,6 +434,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="TrainConfig.seed")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--out", default="runs/gem", help="output folder")
+    p.add_argument("--init-from", help="initialise matching weights from this checkpoint (fresh optimiser)")
     p.add_argument("--resume", help="checkpoint to resume from ('auto' = <out>/last.pt if present)")
     p.add_argument("--checkpoint-every", type=int, default=500, help="steps between <out>/last.pt checkpoints")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
@@ -436,7 +449,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
     overrides = {}
     for field_name, value in (("num_gaussians", args.num_gaussians), ("embed_dim", args.embed_dim),
                               ("num_blocks", args.num_blocks), ("num_cameras", args.num_cameras),
-                              ("num_history", args.num_history)):
+                              ("num_history", args.num_history), ("velocity_mode", args.velocity_mode)):
         if value is not None:
             overrides[field_name] = value
     if args.image_size is not None:
@@ -464,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     options = RunOptions(
         data=args.data, version=args.version, split=args.split, out=args.out, device=args.device,
         max_steps=args.max_steps, stop_after=args.stop_after, samples=args.samples, resume=resume,
+        init_from=args.init_from,
         workers=args.workers,
         checkpoint_every=args.checkpoint_every, history_grad=not args.no_history_grad, ddp=args.ddp,
         progress=not args.no_progress,
