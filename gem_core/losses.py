@@ -254,8 +254,10 @@ def coarsen_labels(labels: Tensor, mask: Tensor | None, factor: int) -> tuple[Te
     if x % factor or y % factor or z % factor:
         raise ValueError(f"grid {(x, y, z)} is not divisible by the coarsening factor {factor}")
     f = factor
-    blocks = labels.reshape(*lead, x // f, f, y // f, f, z // f, f)
-    blocks = blocks.movedim(-5, -3).movedim(-4, -2)  # [..., X/f, Y/f, Z/f, f, f, f] (order irrelevant)
+    n_lead = len(lead)
+    # [..., X/f, f, Y/f, f, Z/f, f] -> [..., X/f, Y/f, Z/f, f, f, f]
+    to_blocks = [*range(n_lead), n_lead, n_lead + 2, n_lead + 4, n_lead + 1, n_lead + 3, n_lead + 5]
+    blocks = labels.reshape(*lead, x // f, f, y // f, f, z // f, f).permute(to_blocks)
     blocks = blocks.reshape(-1, f * f * f).long()                    # [N coarse voxels, f³]
     n = blocks.shape[0]
     owner = torch.arange(n, device=labels.device)[:, None].expand_as(blocks)
@@ -266,6 +268,6 @@ def coarsen_labels(labels: Tensor, mask: Tensor | None, factor: int) -> tuple[Te
     coarse = coarse.reshape(*lead, x // f, y // f, z // f)
     coarse_mask = None
     if mask is not None:
-        mb = mask.reshape(*lead, x // f, f, y // f, f, z // f, f).movedim(-5, -3).movedim(-4, -2)
+        mb = mask.reshape(*lead, x // f, f, y // f, f, z // f, f).permute(to_blocks)
         coarse_mask = mb.reshape(*lead, x // f, y // f, z // f, f * f * f).any(-1)
     return coarse, coarse_mask

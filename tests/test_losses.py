@@ -163,3 +163,30 @@ def test_coarsen_labels():
     assert cmask.tolist() == [[[False], [False]], [[False], [True]]]
     with pytest.raises(ValueError, match="divisible"):
         coarsen_labels(torch.zeros(3, 4, 2, dtype=torch.long), None, 2)
+
+
+def test_coarsen_labels_keeps_every_block_in_place():
+    """Each coarse voxel summarises exactly its own f³ fine voxels (checked against a loop)."""
+    from gem_core.losses import coarsen_labels
+
+    g = torch.Generator().manual_seed(0)
+    labels = torch.full((2, 8, 6, 4), 17, dtype=torch.long)
+    occupied = torch.rand(labels.shape, generator=g) < 0.3
+    labels[occupied] = torch.randint(0, 17, (int(occupied.sum()),), generator=g)
+    mask = torch.rand(labels.shape, generator=g) < 0.2
+    coarse, cmask = coarsen_labels(labels, mask, 2)
+    assert coarse.shape == (2, 4, 3, 2)
+    for b in range(2):
+        for i in range(4):
+            for j in range(3):
+                for k in range(2):
+                    block = labels[b, 2 * i:2 * i + 2, 2 * j:2 * j + 2, 2 * k:2 * k + 2].reshape(-1)
+                    occ = block[block != 17]
+                    want = 17 if occ.numel() == 0 else int(torch.bincount(occ, minlength=17).argmax())
+                    assert int(coarse[b, i, j, k]) == want
+                    assert bool(cmask[b, i, j, k]) == bool(mask[b, 2 * i:2 * i + 2, 2 * j:2 * j + 2, 2 * k:2 * k + 2].any())
+    # a ground layer at fine z index 2 lands in coarse z index 1
+    ground = torch.full((4, 4, 16), 17, dtype=torch.long)
+    ground[:, :, 2] = 11
+    c, _ = coarsen_labels(ground, None, 2)
+    assert (c[:, :, 1] == 11).all() and (c[:, :, [0, 2, 3, 4, 5, 6, 7]] == 17).all()
