@@ -31,14 +31,15 @@ $(VENV)/bin/python:
 # lists the dists that the ROS wheels carry inside them, which pip cannot install on their own), then the
 # wheels' build-farm paths rewritten for CMake.
 $(STAMPS)/deps: requirements.in requirements.lock | $(VENV)/bin/python
-	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.in -c requirements.lock
+	$(PY) -m pip install -qq --disable-pip-version-check -r requirements.in -c requirements.lock
 	$(PY) tools/fix_ros_cmake_paths.py $(VPREFIX)
 	@mkdir -p $(STAMPS) && touch $@
 
 # gem_msgs (ament_cmake) and gem_ros (ament_python) built by colcon straight into the venv prefix, so the
 # venv holds share/ament_index/.../gem_ros and lib/gem_ros/gem_node like any ROS install prefix.
 # vendor/ holds tf2_msgs (TFMessage), which PyPI lacks; a full ROS install has its own and skips vendor/.
-$(STAMPS)/build: $(STAMPS)/deps $(MSG_FILES) setup.py setup.cfg package.xml resource/gem_ros
+# models/*.pt|md: the shipped model, installed to share/gem_ros/models (setup.py data_files).
+$(STAMPS)/build: $(STAMPS)/deps $(MSG_FILES) setup.py setup.cfg package.xml resource/gem_ros $(wildcard models/*.pt models/*.md)
 	AMENT_PREFIX_PATH=$(VPREFIX) CMAKE_PREFIX_PATH=$(VPREFIX) $(VPREFIX)/bin/colcon --log-base build/log build \
 	  --base-paths . msg_defs vendor --merge-install --install-base $(VPREFIX) --build-base build/colcon \
 	  --symlink-install --event-handlers console_direct- \
@@ -59,7 +60,7 @@ kernels: $(STAMPS)/kernels
 
 # The sample bag (one synthetic scene, regenerated deterministically; not committed).
 SAMPLE_BAG := bags/sample/synth_sample
-$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels
+$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels bags/make_sample.py
 	$(PY) -m bags.make_sample --out $(SAMPLE_BAG)
 
 sample: $(SAMPLE_BAG)/metadata.yaml
@@ -67,6 +68,9 @@ sample: $(SAMPLE_BAG)/metadata.yaml
 test: setup sample
 	source ./env.sh && python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS) tests
 
+# gem_node + gem-replay of the sample bag + the query service -> pictures and metrics in out/demo/ (~1 min).
+# To refresh the README's pictures after changing the shipped model:
+#   source ./env.sh && python -m gem_ros.demo --out out/demo --publish-images docs/images
 demo: setup sample
 	source ./env.sh && python -m gem_ros.demo --out out/demo
 

@@ -1,5 +1,7 @@
 """ament_python package gem_ros: the GEM node, the gem_core model library and the bag tools."""
 
+from glob import glob
+
 from setuptools import find_packages, setup
 
 PACKAGE = "gem_ros"
@@ -13,6 +15,8 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", ["gem_ros/config/gem_node.yaml"]),
+        # the shipped model (gem_ros.params.shipped_checkpoint finds it here in an installed package)
+        (f"share/{PACKAGE}/models", sorted(glob("models/*.pt") + glob("models/*.md"))),
     ],
     install_requires=["setuptools"],
     zip_safe=False,

@@ -2,9 +2,13 @@
 
     python -m bags.make_sample --out bags/sample/synth_sample
 
-writes ``<out>/`` (a rosbag2 folder, MCAP, CompressedImage cameras, lidar, Occ3D ground truth) from one
-synthetic scene of ``--duration`` seconds at ``--image-size``. The synthetic dataset is written to a
+writes ``<out>/`` (a rosbag2 folder, MCAP, CompressedImage cameras, thinned lidar, Occ3D ground truth) from
+one synthetic scene of ``--duration`` seconds at ``--image-size``. The synthetic dataset is written to a
 temporary folder and removed afterwards. Same seed and library versions -> the same bag content.
+
+The defaults are what ``make demo`` needs: 8 s (2 s of history + 3 s of forecast with ground truth,
+several times over), images rendered at SMALL's network input 128x224 (no resizing in the node), JPEG
+quality 75 and a sparse lidar (the node does not use it) to keep the bag small.
 """
 
 from __future__ import annotations
@@ -24,8 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m bags.make_sample", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, required=True, help="the sample bag folder to create (replaced if present)")
     p.add_argument("--seed", type=int, default=7, help="gem-synth dataset seed (default %(default)s)")
-    p.add_argument("--duration", type=float, default=4.0, help="scene length, s (default %(default)s)")
-    p.add_argument("--image-size", type=int, nargs=2, default=[112, 200], metavar=("H", "W"))
+    p.add_argument("--duration", type=float, default=8.0, help="scene length, s (default %(default)s)")
+    p.add_argument("--image-size", type=int, nargs=2, default=[128, 224], metavar=("H", "W"),
+                   help="rendered camera images, pixels (default: SMALL's network input %(default)s)")
+    p.add_argument("--camera-hz", type=float, default=12.0, help="camera rate, Hz (default %(default)s)")
+    p.add_argument("--jpeg-quality", type=int, default=75, help="JPEG quality (default %(default)s)")
+    p.add_argument("--lidar-azimuths", type=int, default=60,
+                   help="lidar firings per turn (32 rings each; default %(default)s, sparse: the node needs no lidar)")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     return p
 
@@ -37,8 +46,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="gem_sample_") as tmp:
         data = Path(tmp) / "synth"
         rc = synth_cli.main(["--scenes", "1", "--out", str(data), "--seed", str(args.seed), "--duration",
-                             str(args.duration), "--image-size", *map(str, args.image_size), "--workers", "1",
-                             "--no-progress"])
+                             str(args.duration), "--image-size", *map(str, args.image_size),
+                             "--camera-hz", str(args.camera_hz), "--jpeg-quality", str(args.jpeg_quality),
+                             "--lidar-azimuths", str(args.lidar_azimuths), "--workers", "1", "--no-progress"])
         if rc:
             print(f"make_sample: gem-synth failed with exit code {rc}", file=sys.stderr)
             return rc

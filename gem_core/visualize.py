@@ -113,6 +113,14 @@ def draw_path(img: np.ndarray, waypoints: np.ndarray, grid: GridConfig, scale: i
     return img
 
 
+def draw_points(img: np.ndarray, xy: np.ndarray, grid: GridConfig, scale: int = 2,
+                colour: tuple[int, int, int] = (255, 255, 255), radius: int = 2) -> np.ndarray:
+    """Draw ego-frame positions (xy [N, 2] m) as filled dots onto a BEV image (in place; returned)."""
+    for c, r in _metres_to_pixels(np.asarray(xy, dtype=np.float64)[:, :2], grid, scale):
+        cv2.circle(img, (int(round(c)), int(round(r))), radius, colour, -1, cv2.LINE_AA)
+    return img
+
+
 def caption(img: np.ndarray, text: str) -> np.ndarray:
     """A copy of ``img`` with a title bar."""
     bar = np.full((26, img.shape[1], 3), 40, dtype=np.uint8)
@@ -138,4 +146,5 @@ def save_png(path: str, rgb: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
-__all__ = ["bev_from_labels", "bev_from_points", "draw_gaussians", "draw_path", "caption", "legend", "save_png"]
+__all__ = ["bev_from_labels", "bev_from_points", "draw_gaussians", "draw_path", "draw_points", "caption", "legend",
+           "save_png"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
@@ -64,8 +65,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                                       "(sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8)."),
     "odom_topic": ("/odom", "nav_msgs/Odometry topic: pose of base_frame in the odom frame."),
     "odom_tolerance": (0.25, "s: the odometry sample nearest to a frame's stamp must be at most this far away."),
-    "checkpoint": ("", "GEM checkpoint (.pt from gem-train). Empty = randomly initialised model (outputs are "
-                       "meaningless; a warning is logged)."),
+    "checkpoint": ("", "GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt "
+                       "when it exists and the configuration is preset SMALL without overrides, else a randomly "
+                       "initialised model (outputs are meaningless; a warning is logged)."),
     "preset": ("SMALL", "Model configuration preset: " + ", ".join(PRESETS) + "."),
     "model_num_gaussians": (0, "Override of the preset's number of Gaussians Q (0 = preset value)."),
     "model_image_size": ([0, 0], "Override of the preset's network input size [H, W] pixels ([0, 0] = preset)."),
@@ -281,7 +283,42 @@ def validate(values: dict[str, object]) -> NodeParams:
     if params.sync_tolerance >= cfg.frame_dt / 2:
         raise ParameterError(f"parameter 'sync_tolerance' {params.sync_tolerance} s must be below half the "
                              f"keyframe spacing ({cfg.frame_dt / 2} s)")
-    return params
+    return replace(params, checkpoint=resolve_checkpoint(params))
+
+
+SHIPPED_MODEL = "gem_small_synth.pt"
+"""File name of the shipped release model (preset SMALL exactly, trained on synthetic scenes)."""
+
+
+def shipped_checkpoint() -> Path | None:
+    """The shipped model ``models/gem_small_synth.pt``, or None when it is not there.
+
+    Looked up in the source tree next to the package (``<repo>/models/``), then in the installed
+    ``share/gem_ros/models/`` (via ament_index_python when it is importable). Only checks that a file
+    exists; the node loads it (and refuses it when it does not fit the configuration).
+    """
+    candidates = [Path(__file__).resolve().parents[1] / "models" / SHIPPED_MODEL]
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    except ImportError:
+        pass
+    else:
+        try:
+            candidates.append(Path(get_package_share_directory("gem_ros")) / "models" / SHIPPED_MODEL)
+        except (PackageNotFoundError, OSError):  # not installed, or AMENT_PREFIX_PATH unset
+            pass
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def resolve_checkpoint(params: NodeParams) -> str:
+    """The checkpoint the node loads: parameter 'checkpoint', or the shipped model when the parameter is
+    empty and the configuration is the shipped one (preset SMALL, no model overrides); "" = random model."""
+    if params.checkpoint:
+        return params.checkpoint
+    if params.preset != "SMALL" or params.model_num_gaussians or tuple(params.model_image_size) != (0, 0):
+        return ""
+    found = shipped_checkpoint()
+    return str(found) if found is not None else ""
 
 
 def model_config(params: NodeParams) -> ModelConfig:
@@ -326,4 +363,5 @@ def horizon_topic_suffix(horizon_s: float) -> str:
 
 
 __all__ = ["CAMERA_CHANNELS", "PARAMETERS", "NodeParams", "ParameterError", "declare_node_params", "validate",
-           "model_config", "output_grid", "horizon_topic_suffix"]
+           "model_config", "output_grid", "horizon_topic_suffix", "SHIPPED_MODEL", "shipped_checkpoint",
+           "resolve_checkpoint"]

@@ -45,8 +45,9 @@ gem_node:
     odom_topic: /odom
     # s: the odometry sample nearest to a frame's stamp must be at most this far away.
     odom_tolerance: 0.25
-    # GEM checkpoint (.pt from gem-train). Empty = randomly initialised model (outputs are meaningless; a
-    # warning is logged).
+    # GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it
+    # exists and the configuration is preset SMALL without overrides, else a randomly initialised model
+    # (outputs are meaningless; a warning is logged).
     checkpoint: ''
     # Model configuration preset: PAPER, SMALL, GAUSSIANS_6400, GAUSSIANS_12800, UNIFIED_VELOCITY,
     # FULL_4D.
