@@ -1,0 +1,92 @@
+"""Evaluate the shipped model and its baselines; write models/gem_small_synth.json (the card's claims).
+
+    python tools/model_card.py --checkpoint models/gem_small_synth.pt --data data/synth_train \
+        [--unified runs/small_synth_unified/final.pt] --out models/gem_small_synth.json
+
+Scores (gem-eval, camera mask on) on the held-out ("val") scenes of the training dataset for: the shipped
+model; the same model with motion off; the unified-velocity variant (when given); copy-last-GT. Also scores
+the fixed held-out scene that tests/test_shipped_model.py regenerates with gem-synth, so that the test can
+check the claim. Prints the tables in the layout of the paper's Tables 1 and 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+from gem_core.checkpoint import load_model
+from gem_core.config import SMALL
+from gem_core.evaluate import evaluate_model, format_tables
+from gem_core.train import RunOptions, build_dataset
+
+# The fixed held-out scene of tests/test_shipped_model.py: a gem-synth seed never used for training.
+HELDOUT_SCENE = {"seed": 7, "duration": 8.0, "image_size": [128, 224]}
+
+
+def generate_heldout_scene(out: Path) -> Path:
+    """Generate the fixed held-out scene (deterministic) into ``out``; returns the dataset root."""
+    from gem_core import synth_cli
+
+    rc = synth_cli.main(["--scenes", "1", "--out", str(out), "--seed", str(HELDOUT_SCENE["seed"]),
+                         "--duration", str(HELDOUT_SCENE["duration"]), "--image-size",
+                         *map(str, HELDOUT_SCENE["image_size"]), "--workers", "1", "--no-progress"])
+    if rc:
+        raise RuntimeError(f"gem-synth failed with exit code {rc}")
+    return out
+
+
+def score(model, data: str, split: str, baseline: str = "none", method: str = "", stride: int = 1) -> dict:
+    """gem-eval scores (camera mask on) of ``model`` over every ``stride``-th sample of a split."""
+    from torch.utils.data import Subset
+
+    dataset = build_dataset(RunOptions(data=data, version="v1.0-synth", split=split), SMALL)
+    if stride > 1:
+        dataset = Subset(dataset, list(range(0, len(dataset), stride)))
+    with torch.no_grad():
+        report = evaluate_model(model, dataset, baseline=baseline, method=method)
+    return report.to_dict()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="the gem-synth training dataset (its val split is held out)")
+    p.add_argument("--unified", help="checkpoint of the unified-velocity variant")
+    p.add_argument("--out", required=True, help="JSON file for the card's claims")
+    p.add_argument("--stride", type=int, default=1, help="score every N-th held-out sample (default all)")
+    p.add_argument("--skip-fixed", action="store_true", help="only the held-out table (keep the fixed-scene claim)")
+    args = p.parse_args(argv)
+    torch.manual_seed(0)
+    model, _ = load_model(args.checkpoint, SMALL)
+    k = args.stride
+    rows = {
+        "GEM SMALL (shipped)": score(model, args.data, "val", method="GEM SMALL (shipped)", stride=k),
+        "motion off": score(model, args.data, "val", "motion-off", method="motion off", stride=k),
+    }
+    if args.unified:
+        unified, _ = load_model(args.unified)
+        rows["unified velocity"] = score(unified, args.data, "val", method="unified velocity", stride=k)
+    rows["copy last GT"] = score(None, args.data, "val", "copy-last", method="copy last GT", stride=k)
+    for scores in rows.values():
+        print(format_tables(scores))
+    out = Path(args.out)
+    card = json.loads(out.read_text()) if out.is_file() else {}
+    card["heldout_val"] = rows
+    card["heldout_val_stride"] = k
+    if not args.skip_fixed:
+        with tempfile.TemporaryDirectory() as tmp:
+            heldout = generate_heldout_scene(Path(tmp) / "heldout")
+            fixed = score(model, str(heldout), "all", method="fixed held-out scene")
+        card["fixed_scene"] = {"scene": HELDOUT_SCENE, "scores": fixed}
+    out.write_text(json.dumps(card, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
