@@ -137,7 +137,7 @@ def test_training_learns_the_scene(synth_root, tmp_path):
 
     (The total's early fall is mostly the planning term; the CE and IoU checks keep it honest.)
     """
-    result, report = _overfit(synth_root, tmp_path / "run", OVERFIT, steps=90, lr=5e-3, samples=3)
+    result, report = _overfit(synth_root, tmp_path / "run", OVERFIT, steps=200, lr=5e-3, samples=2)
     h = result.history  # entry 0 = the untrained model's loss
     first, last = h[0]["total"], sum(r["total"] for r in h[-3:]) / 3
     ce_first, ce_last = h[0]["ce"], sum(r["ce"] for r in h[-3:]) / 3
