@@ -38,7 +38,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from gem_core.config import GridConfig, ModelConfig
-from gem_core.data.dataset import OccDataset
+from gem_core.data.dataset import ego_state_from_history
 from gem_core.data.images import ImageConfig
 from gem_core.gaussians import GaussianWorld
 from gem_core.geometry import planar_pose_delta
@@ -152,7 +152,7 @@ class ForecastRunner:
         ego_to_current = torch.linalg.inv(poses[-1]) @ poses                                 # [T, 4, 4]
         times = np.array([(f.stamp_ns - now.stamp_ns) / NS for f in frames])                 # [T] s
         history = planar_pose_delta(poses[-1].expand(t_count, 4, 4), poses).numpy()          # [T, 3] (x, y, yaw)
-        ego_state = OccDataset._ego_state(history, times)                                    # [5]
+        ego_state = ego_state_from_history(history, times)                                    # [5]
         h, w = self.cfg.image_size
         f32 = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=self.device)[None]  # noqa: E731
         inp = GEMInput(

@@ -157,7 +157,7 @@ class OccDataset(Dataset):
                 cam_to_ego[ti, ni] = global_to_t @ tables.ego_pose_matrix(sd_token) @ tables.sensor_to_ego_matrix(sd_token)
 
         ego_history = _planar(ego_to_current)
-        ego_state = self._ego_state(ego_history, frame_times)
+        ego_state = ego_state_from_history(ego_history, frame_times)
 
         fut_rel = np.stack([global_to_now @ tables.ego_pose_matrix(self.reference_data(t)) for t in fut]) \
             if fut else np.zeros((0, 4, 4))
@@ -200,25 +200,30 @@ class OccDataset(Dataset):
             timestamp_us=int(ts_now),
         )
 
-    @staticmethod
-    def _ego_state(history: np.ndarray, times: np.ndarray) -> np.ndarray:
-        """(vx, vy, ax, ay, yaw_rate) in the current frame from backward differences of (x, y, yaw) [T, 3].
-
-        Velocity = displacement over the last interval / its duration (the mean velocity over the
-        last 0.5 s); acceleration = change of that velocity over the previous interval; zeros where
-        the history is too short.
-        """
-        out = np.zeros(5)
-        if len(times) >= 2:
-            dt = times[-1] - times[-2]
-            if dt > 0:
-                v = (history[-1, :2] - history[-2, :2]) / dt
-                out[0:2] = v
-                out[4] = _wrap(history[-1, 2] - history[-2, 2]) / dt
-                if len(times) >= 3 and times[-2] - times[-3] > 0:
-                    v_prev = (history[-2, :2] - history[-3, :2]) / (times[-2] - times[-3])
-                    out[2:4] = (v - v_prev) / (0.5 * (times[-1] - times[-3]))
-        return out
 
 
-__all__ = ["DatasetConfig", "OccDataset", "load_lidar_points"]
+def ego_state_from_history(history: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Ego state (vx, vy, ax, ay, yaw_rate) in the current frame from past poses.
+
+    Args:
+        history: [T, 3] past (x, y, yaw) in the current ego frame (last row = now); m, rad.
+        times: [T] s relative to now.
+
+    Velocity = displacement over the last interval / its duration (the mean velocity over the
+    last 0.5 s); acceleration = change of that velocity over the previous interval; zeros where
+    the history is too short.
+    """
+    out = np.zeros(5)
+    if len(times) >= 2:
+        dt = times[-1] - times[-2]
+        if dt > 0:
+            v = (history[-1, :2] - history[-2, :2]) / dt
+            out[0:2] = v
+            out[4] = _wrap(history[-1, 2] - history[-2, 2]) / dt
+            if len(times) >= 3 and times[-2] - times[-3] > 0:
+                v_prev = (history[-2, :2] - history[-3, :2]) / (times[-2] - times[-3])
+                out[2:4] = (v - v_prev) / (0.5 * (times[-1] - times[-3]))
+    return out
+
+
+__all__ = ["DatasetConfig", "OccDataset", "ego_state_from_history", "load_lidar_points"]
