@@ -159,6 +159,14 @@ class TrainConfig:
     plan_weight: float = 1.0
     use_camera_mask: bool = True
     seed: int = 0
+    # Per-class weights of the cross-entropy (18 values, Occ3D order); () = unweighted (the paper).
+    # gem-train --class-weights balanced computes them from the training labels.
+    class_weights: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
+            raise ValueError(f"TrainConfig.class_weights must be 18 positive values (or empty), "
+                             f"got {self.class_weights}")
 
 
 

@@ -70,8 +70,12 @@ def _flatten_supervised(probs: Tensor, labels: Tensor, mask: Tensor | None) -> t
     return flat_p, flat_l
 
 
-def occupancy_cross_entropy(probs: Tensor, labels: Tensor, mask: Tensor | None = None, eps: float = 1e-6) -> Tensor:
+def occupancy_cross_entropy(probs: Tensor, labels: Tensor, mask: Tensor | None = None, eps: float = 1e-6,
+                            class_weights: Tensor | None = None) -> Tensor:
     """Voxel cross-entropy on splatted probabilities: mean of −log(p_label) over supervised voxels.
+
+    With ``class_weights`` [C] it is the weighted mean Σ w_label·(−log p_label) / Σ w_label (as
+    ``torch.nn.functional.cross_entropy(weight=...)``).
 
     Args:
         probs: [..., C] class probabilities (e.g. [B, T, X, Y, Z, 18]); not logits.
@@ -87,7 +91,13 @@ def occupancy_cross_entropy(probs: Tensor, labels: Tensor, mask: Tensor | None =
     if flat_l.numel() == 0:
         return probs.sum() * 0.0
     p_true = flat_p.gather(1, flat_l[:, None])[:, 0]
-    return -torch.log(p_true.clamp_min(eps)).mean()
+    nll = -torch.log(p_true.clamp_min(eps))
+    if class_weights is None:
+        return nll.mean()
+    if class_weights.shape != (probs.shape[-1],):
+        raise ValueError(f"class_weights must be [{probs.shape[-1]}], got {tuple(class_weights.shape)}")
+    w = class_weights.to(device=nll.device, dtype=nll.dtype)[flat_l]
+    return (w * nll).sum() / w.sum()
 
 
 def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, classes: str = "present") -> Tensor:
@@ -222,7 +232,8 @@ def gem_loss(
     if probs.shape[-1] != NUM_CLASSES:
         raise ValueError(f"probs must have {NUM_CLASSES} classes in the last dim, got {tuple(probs.shape)}")
     use_mask = mask if cfg.use_camera_mask else None
-    ce = occupancy_cross_entropy(probs, labels, use_mask)
+    weights = torch.tensor(cfg.class_weights, dtype=probs.dtype, device=probs.device) if cfg.class_weights else None
+    ce = occupancy_cross_entropy(probs, labels, use_mask, class_weights=weights)
     lov = lovasz_softmax(probs, labels, use_mask)
     if waypoints is not None and target_waypoints is not None:
         plan = planning_mse(waypoints, target_waypoints)

@@ -37,12 +37,14 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from gem_core.checkpoint import load_checkpoint, save_checkpoint
+from gem_core.classes import NUM_CLASSES
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig, TrainConfig
 from gem_core.losses import LossTerms, coarsen_labels, gem_loss
 
 __all__ = [
     "RunOptions",
     "TrainResult",
+    "balanced_class_weights",
     "coarse_grid",
     "coarsening_factor",
     "supervision_targets",
@@ -229,6 +231,40 @@ def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
     if options.samples is not None:
         dataset = Subset(dataset, list(range(min(options.samples, len(dataset)))))
     return dataset
+
+
+def balanced_class_weights(dataset: Dataset, label_grid: GridConfig, model_grid: GridConfig, every: int = 8,
+                           max_weight: float = 20.0) -> tuple[float, ...]:
+    """CE class weights from the training labels: w_c = clip(sqrt(f_max / f_c), 1, max_weight).
+
+    f_c is the frequency of class c among the camera-visible voxels of the supervision grid (labels
+    coarsened as in training) of every ``every``-th sample's current keyframe; f_max is the most frequent
+    class (free space, weight 1). Classes never seen get weight 1. Inverse square-root frequency lifts
+    the rare dynamic classes (cars are ~0.5 % of visible voxels) without letting them swamp the loss.
+
+    Args:
+        dataset: an OccDataset (or a Subset of one).
+        label_grid, model_grid: the label files' grid and the supervision grid.
+    """
+    from gem_core.data.occ3d import label_path, load_labels
+
+    indices = list(getattr(dataset, "indices", range(len(dataset))))
+    base = getattr(dataset, "dataset", dataset)
+    if not hasattr(base, "items"):
+        raise TypeError("balanced_class_weights needs an OccDataset (or a Subset of one)")
+    factor = coarsening_factor(label_grid, model_grid)
+    counts = np.zeros(NUM_CLASSES, dtype=np.float64)
+    for index in indices[::max(1, every)]:
+        scene, i = base.items[index]
+        lb = load_labels(label_path(base.root, scene["name"], scene["sample_tokens"][i]), label_grid)
+        labels, mask = coarsen_labels(torch.from_numpy(lb.semantics.astype(np.int64)),
+                                      torch.from_numpy(lb.mask_camera.astype(bool)), factor)
+        counts += np.bincount(labels[mask].numpy(), minlength=NUM_CLASSES)
+    if counts.sum() == 0:
+        raise ValueError("balanced_class_weights: no camera-visible voxel in the sampled labels")
+    freq = counts / counts.sum()
+    weights = np.where(freq > 0, np.sqrt(freq.max() / np.maximum(freq, 1e-12)), 1.0)
+    return tuple(float(round(w, 4)) for w in np.clip(weights, 1.0, max_weight))
 
 
 def seed_everything(seed: int) -> None:
@@ -428,6 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="per-process batch size (TrainConfig.batch_size)")
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr)")
     p.add_argument("--warmup-iters", type=int, help="warm-up steps (TrainConfig.warmup_iters)")
+    p.add_argument("--class-weights", metavar="balanced|W0,...,W17",
+                   help="weight the CE per class: 'balanced' (inverse sqrt frequency of the training labels, "
+                        "see balanced_class_weights) or 18 comma-separated numbers; default unweighted")
     p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
     p.add_argument("--no-history-grad", action="store_true",
                    help="train the backbone through the newest frame only (older frames encoded without gradient)")
@@ -464,6 +503,11 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
             train_over[field_name] = value
     if args.no_camera_mask:
         train_over["use_camera_mask"] = False
+    if args.class_weights and args.class_weights != "balanced":
+        try:
+            train_over["class_weights"] = tuple(float(v) for v in args.class_weights.split(","))
+        except ValueError:
+            raise SystemExit(f"gem-train: --class-weights {args.class_weights!r}: expected 'balanced' or 18 numbers")
     return model_cfg, replace(TrainConfig(), **train_over)
 
 
@@ -482,7 +526,12 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint_every=args.checkpoint_every, history_grad=not args.no_history_grad, ddp=args.ddp,
         progress=not args.no_progress,
     )
-    result = train(model_cfg, train_cfg, options)
+    dataset = None
+    if args.class_weights == "balanced":
+        dataset = build_dataset(options, model_cfg)
+        train_cfg = replace(train_cfg, class_weights=balanced_class_weights(dataset, options.label_grid, model_cfg.grid))
+        print(f"gem-train: balanced CE class weights {list(train_cfg.class_weights)}", file=sys.stderr)
+    result = train(model_cfg, train_cfg, options, dataset=dataset)
     if result.history:
         first, last = result.history[0], result.history[-1]
         print(f"gem-train: {result.steps} steps in {result.seconds:.1f} s; loss {first['total']:.4f} -> "

@@ -37,6 +37,7 @@ DIFFERENCES = {
 TRAIN_TABLE = {
     "lr": 2e-4, "weight_decay": 0.01, "epochs": 20, "batch_size": 1, "warmup_iters": 500, "grad_clip": 35.0,
     "ce_weight": 6.0, "lovasz_weight": 1.0, "plan_weight": 1.0, "use_camera_mask": True, "seed": 0,
+    "class_weights": (),  # unweighted CE, as the paper
 }
 
 

@@ -190,3 +190,30 @@ def test_coarsen_labels_keeps_every_block_in_place():
     ground[:, :, 2] = 11
     c, _ = coarsen_labels(ground, None, 2)
     assert (c[:, :, 1] == 11).all() and (c[:, :, [0, 2, 3, 4, 5, 6, 7]] == 17).all()
+
+
+def test_weighted_cross_entropy_matches_torch_and_reduces_to_the_mean():
+    """class_weights: the weighted mean of torch's cross_entropy(weight=...); uniform weights = the plain mean."""
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 3, 4, 18, generator=g, dtype=torch.float64)
+    probs = logits.softmax(-1)
+    labels = torch.randint(0, 18, (2, 3, 4), generator=g)
+    mask = torch.rand(2, 3, 4, generator=g) > 0.3
+    w = torch.rand(18, generator=g, dtype=torch.float64) + 0.5
+    got = occupancy_cross_entropy(probs, labels, mask, class_weights=w)
+    ref = torch.nn.functional.cross_entropy(probs.log()[mask], labels[mask], weight=w)
+    assert torch.allclose(got, ref, atol=1e-10)
+    plain = occupancy_cross_entropy(probs, labels, mask)
+    assert torch.allclose(occupancy_cross_entropy(probs, labels, mask, class_weights=torch.full((18,), 3.0,
+                                                  dtype=torch.float64)), plain, atol=1e-12)
+    with pytest.raises(ValueError, match="class_weights"):
+        occupancy_cross_entropy(probs, labels, mask, class_weights=w[:5])
+
+
+def test_train_config_rejects_bad_class_weights():
+    from gem_core.config import TrainConfig
+
+    assert TrainConfig(class_weights=tuple([1.0] * 18)).class_weights == tuple([1.0] * 18)
+    for bad in ((1.0, 2.0), tuple([1.0] * 17 + [0.0])):
+        with pytest.raises(ValueError, match="class_weights"):
+            TrainConfig(class_weights=bad)

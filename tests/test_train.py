@@ -132,6 +132,22 @@ def _overfit(root, out, cfg, steps, lr, samples):
     return result, report
 
 
+def test_balanced_class_weights_and_cli(synth_root, tmp_path):
+    """--class-weights balanced: inverse sqrt frequency of the visible training labels, free = 1, in [1, 20]."""
+    from gem_core.classes import FREE
+    from gem_core.train import balanced_class_weights, build_dataset, build_parser, configs_from_args
+
+    options = _options(synth_root, tmp_path / "run", samples=4)
+    dataset = build_dataset(options, OVERFIT)
+    w = balanced_class_weights(dataset, options.label_grid, OVERFIT.grid, every=1)
+    assert len(w) == 18 and w[FREE] == 1.0 and all(1.0 <= x <= 20.0 for x in w), w
+    assert max(w) > 2.0, w  # some occupied class is rarer than free space
+    args = build_parser().parse_args(["--data", "x", "--class-weights", ",".join(["2"] * 18)])
+    assert configs_from_args(args)[1].class_weights == tuple([2.0] * 18)
+    with pytest.raises(SystemExit):
+        configs_from_args(build_parser().parse_args(["--data", "x", "--class-weights", "heavy"]))
+
+
 def test_training_learns_the_scene(synth_root, tmp_path):
     """Always-on, CPU-sized: the total loss falls >= 10x, the occupancy CE >= 4x, geometry IoU >= 0.5.
 
