@@ -1,9 +1,11 @@
 """gem-bag-infer: run GEM over a bag offline (no DDS) and write its forecasts to an output bag.
 
-Reads the cameras (compressed or raw), camera_info, /tf_static and /odom of a converted bag, forms
-synchronised 6-camera frames (:class:`bags.sync.KeyframeSynchroniser`), keeps 2 s of history
-(:class:`bags.sync.FrameHistory`) and, every ``frame_dt`` once the history is full, runs GEM and writes,
-stamped at the observation (the newest camera stamp of the frame), frame base_link:
+Reads the cameras (compressed or raw), camera_info, /tf_static and /odom of a converted bag and feeds the
+camera messages (header stamps) through the live node's input path (:class:`KeyframeFeed`: the node's
+:class:`gem_ros.sync.CameraSynchroniser` and :class:`gem_ros.sync.FrameHistory` with the node's default
+parameters, keyframes every ``frame_dt``, a time jump back resets the history), so frames are grouped and
+history frames picked exactly as ``gem_node`` does. On every keyframe once the history is full it runs GEM
+and writes, stamped at the observation (the newest camera stamp of the frame), frame base_link:
   * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels);
   * ``/gem/plan``: nav_msgs/Path of the planned waypoints (pose k stamped at observation + k·dt);
   * ``/gem/gaussians``: gem_msgs/GaussianWorld.
@@ -20,7 +22,8 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +36,6 @@ from tqdm import tqdm
 
 from bags import messages as m
 from bags.bag_writer import AtomicBagWriter
-from bags.sync import FrameHistory, KeyframeSynchroniser, SyncedFrame
 from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
                          ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
                          occupancy_topic, raw_image_topic)
@@ -43,9 +45,18 @@ from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
+from gem_ros.errors import InputRejected, RejectReason
+from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
 GT_MATCH_NS = 100_000_000
+
+# gem_node's defaults (gem_ros/params.py, which needs rclpy; tests/test_bags_infer.py checks they agree)
+SYNC_TOLERANCE = 0.05       # s: the camera stamps of a synchronised frame span at most this
+HISTORY_LENGTH = 2.0        # s of frames kept
+HISTORY_TOLERANCE = 0.1     # s: a history frame may be this far from its ideal time
+ODOM_TOLERANCE = 0.25       # s: a frame needs an odometry sample this near
+TIME_JUMP_THRESHOLD = 1.0   # s: a stamp this far behind the newest one seen resets the history (a looped bag)
 
 
 class BagInputError(ValueError):
@@ -70,6 +81,11 @@ class BagContext:
 
     def twist_at(self, ns: int) -> np.ndarray:
         return self.odom_twist[self._nearest(ns)]
+
+    def pose_near(self, ns: int, tolerance_s: float = ODOM_TOLERANCE) -> np.ndarray | None:
+        """The pose nearest to ``ns`` if an odometry sample lies within ``tolerance_s``, else None."""
+        j = self._nearest(ns)
+        return self.odom_poses[j] if abs(int(self.odom_stamps[j]) - ns) <= tolerance_s * NS else None
 
     def _nearest(self, ns: int) -> int:
         i = int(np.searchsorted(self.odom_stamps, ns))
@@ -152,9 +168,85 @@ def image_topics(reader: AnyReader) -> dict[str, str]:
     return out
 
 
+# ------------------------------------------------------------------------------ synchronisation
+class KeyframeFeed:
+    """gem_node's input path without ROS (its ``keyframe`` trigger): camera message -> synchronised frame
+    -> keyframe -> history -> the T frames to infer on.
+
+    As in the node: a stamp more than ``time_jump_threshold`` behind the newest one seen (a looped bag)
+    resets the synchroniser and the history (counted as TIME_JUMP_BACK, ``resets``); other stamps that go
+    backwards, and frames without odometry, are rejected and counted in ``rejected`` (never raised).
+    A synchronised frame is a keyframe when it is at least ``frame_dt - sync_tolerance`` after the last
+    kept one; only keyframes enter the history, and each keyframe with a full history is returned once.
+
+    Args:
+        cfg: the model (``num_history``, ``frame_dt``).
+        num_cameras: cameras per frame, in the model's camera order.
+        pose_of: stamp ns -> [4, 4] base -> odom pose, or None when there is no odometry near it
+            (the frame is then rejected, NO_ODOMETRY); None = every frame is accepted.
+    """
+
+    def __init__(self, cfg: ModelConfig, num_cameras: int = len(CAMERA_CHANNELS),
+                 pose_of: Callable[[int], np.ndarray | None] | None = None, sync_tolerance: float = SYNC_TOLERANCE,
+                 history_length: float = HISTORY_LENGTH, history_tolerance: float = HISTORY_TOLERANCE,
+                 time_jump_threshold: float = TIME_JUMP_THRESHOLD) -> None:
+        self.sync = CameraSynchroniser(num_cameras, sync_tolerance)
+        self.history = FrameHistory(history_length, cfg.frame_dt, cfg.num_history, history_tolerance)
+        self.pose_of = pose_of
+        self.keyframe_spacing_ns = (cfg.frame_dt - sync_tolerance) * NS
+        self.time_jump_ns = time_jump_threshold * NS
+        self.rejected: Counter[RejectReason] = Counter()
+        self.resets = 0
+        self.newest_seen_ns: int | None = None
+        self.last_kept_ns: int | None = None
+        self.last_inferred_ns: int | None = None
+
+    def _check_time(self, stamp_ns: int) -> None:
+        if self.newest_seen_ns is not None and stamp_ns < self.newest_seen_ns - self.time_jump_ns:
+            self.rejected[RejectReason.TIME_JUMP_BACK] += 1
+            self.resets += 1
+            self.sync.reset()
+            self.history.reset()
+            self.last_kept_ns = self.last_inferred_ns = None
+            self.newest_seen_ns = stamp_ns
+        elif self.newest_seen_ns is None or stamp_ns > self.newest_seen_ns:
+            self.newest_seen_ns = stamp_ns
+
+    def add(self, camera: int, stamp_ns: int, msg: Any) -> list[SyncedFrame] | None:
+        """Feed one camera message; returns the T history frames (oldest first) when it completes a keyframe
+        and the history is full, else None."""
+        self._check_time(stamp_ns)
+        try:
+            frame = self.sync.add(camera, stamp_ns, msg)
+        except InputRejected as exc:
+            self.rejected[exc.reason] += 1
+            return None
+        if frame is None:
+            return None
+        if self.pose_of is not None:
+            frame.pose = self.pose_of(frame.stamp_ns)
+            if frame.pose is None:
+                self.rejected[RejectReason.NO_ODOMETRY] += 1
+                return None
+        if self.last_kept_ns is not None and frame.stamp_ns - self.last_kept_ns < self.keyframe_spacing_ns:
+            return None
+        try:
+            self.history.add(frame)
+        except InputRejected as exc:
+            self.rejected[exc.reason] += 1
+            return None
+        self.last_kept_ns = frame.stamp_ns
+        frames = self.history.select()
+        if frames is None or frames[-1].stamp_ns == self.last_inferred_ns:
+            return None
+        self.last_inferred_ns = frames[-1].stamp_ns
+        return frames
+
+
 # ---------------------------------------------------------------------------------- model input
 def history_input(frames: Sequence[SyncedFrame], ctx: BagContext, cfg: ModelConfig) -> Any:
-    """The GEMInput (B = 1) of T synchronised frames (oldest first); payloads are image messages."""
+    """The GEMInput (B = 1) of T synchronised frames (oldest first); messages are image messages in
+    CAMERA_CHANNELS order."""
     from gem_core.model import GEMInput
 
     image_cfg = ImageConfig(image_size=cfg.image_size)
@@ -163,8 +255,8 @@ def history_input(frames: Sequence[SyncedFrame], ctx: BagContext, cfg: ModelConf
     images, ks, cams, ego_to_current, times, history = [], [], [], [], [], []
     for f in frames:
         frame_imgs, frame_ks, frame_cams = [], [], []
-        for ch in CAMERA_CHANNELS:
-            bgr = m.image_to_bgr(f.payloads[ch])
+        for ch, msg in zip(CAMERA_CHANNELS, f.messages, strict=True):
+            bgr = m.image_to_bgr(msg)
             tf = resize_crop_for(bgr.shape[:2], image_cfg)
             sh, sw = tf.scaled_size
             bgr = cv2.resize(bgr, (sw, sh), interpolation=cv2.INTER_AREA if sh < bgr.shape[0] else cv2.INTER_LINEAR)
@@ -244,27 +336,21 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
     with AnyReader([bag], default_typestore=bag_typestore()) as reader:
         ctx = read_context(reader)
         cams = image_topics(reader)
-        sync = KeyframeSynchroniser(CAMERA_CHANNELS)
-        history = FrameHistory(cfg.num_history, cfg.frame_dt, tolerance=0.1)
+        camera_index = {topic: CAMERA_CHANNELS.index(ch) for topic, ch in cams.items()}
+        feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near)
         conns = [c for c in reader.connections if c.topic in cams]
-        last_ns: int | None = None
         eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
         times = list(opts.horizons) + eval_times
         with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
             writer.set_custom_data("gem.source_bag", str(bag))
             total = sum(c.msgcount for c in conns)
-            for conn, ts, raw in tqdm(reader.messages(connections=conns), total=total, unit="msg",
+            for conn, _, raw in tqdm(reader.messages(connections=conns), total=total, unit="msg",
                                       disable=not opts.progress, desc=bag.name):
-                frame = sync.add(cams[conn.topic], ts, reader.deserialize(raw, conn.msgtype))
-                if frame is None:
-                    continue
-                history.push(frame)
-                if last_ns is not None and frame.stamp_ns - last_ns < cfg.frame_dt * 1e9 - history.tolerance_ns:
-                    continue
-                frames = history.select()
+                msg = reader.deserialize(raw, conn.msgtype)
+                frames = feed.add(camera_index[conn.topic], m.stamp_to_ns(msg.header.stamp), msg)
                 if frames is None:
                     continue
-                last_ns = now = frame.stamp_ns
+                now = frames[-1].stamp_ns
                 inp = history_input(frames, ctx, cfg).to(opts.device)
                 with torch.no_grad():
                     out = model(inp)
@@ -306,6 +392,10 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
                 count += 1
                 if opts.max_inferences and count >= opts.max_inferences:
                     break
+    if feed.rejected:
+        counts = ", ".join(f"{r.value} {n}" for r, n in sorted(feed.rejected.items(), key=lambda x: x[0].value))
+        print(f"gem-bag-infer: {bag.name}: rejected input: {counts}"
+              + (f" ({feed.resets} history resets)" if feed.resets else ""), file=sys.stderr)
     report = None
     if scored:
         report = EvalReport(occ_metrics, plan_metrics, scored, True, "GEM (bag)").to_dict()

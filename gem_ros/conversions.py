@@ -5,13 +5,13 @@ TransformStamped / parameter lists -> camera extrinsics. Outputs: occupancy Poin
 label uint8, probability float32), nav_msgs/Path, gem_msgs/GaussianWorld, visualization_msgs/MarkerArray.
 
 Quaternions are (x, y, z, w) in messages and (w, x, y, z) inside gem_core; the conversion happens here.
-Bad input raises :class:`InputRejected` carrying a :class:`RejectReason`, which the node counts.
+Bad input raises :class:`InputRejected` carrying a :class:`RejectReason`, which the node counts (both are
+defined ROS-free in :mod:`gem_ros.errors` and re-exported here).
 """
 
 from __future__ import annotations
 
 import array
-import enum
 import math
 
 import cv2
@@ -27,35 +27,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from gem_core.classes import CLASS_COLORS, CLASS_NAMES, FREE
 from gem_core.data.images import ImageConfig, ResizeCrop, resize_crop_for
 from gem_core.gaussians import GaussianWorld
-
-# --- rejected input -----------------------------------------------------------------------------
-
-
-class RejectReason(enum.Enum):
-    """Why an input message was not used (the keys of the node's drop counters and diagnostics)."""
-
-    UNDECODABLE_IMAGE = "undecodable_image"
-    BAD_ENCODING = "bad_encoding"
-    BAD_SIZE = "bad_size"
-    NO_CAMERA_INFO = "no_camera_info"
-    BAD_CAMERA_INFO = "bad_camera_info"
-    OUT_OF_ORDER = "out_of_order"
-    TIME_JUMP_BACK = "time_jump_back"
-    ODOM_NON_FINITE = "odom_non_finite"
-    NO_ODOMETRY = "no_odometry"
-    UNSYNCHRONISED = "unsynchronised"
-    INFERENCE_BUSY = "inference_busy"
-    INFERENCE_FAILED = "inference_failed"
-
-
-class InputRejected(ValueError):
-    """An input message the node cannot use; ``reason`` says which counter it goes to."""
-
-    def __init__(self, reason: RejectReason, detail: str) -> None:
-        super().__init__(f"{reason.value}: {detail}")
-        self.reason = reason
-        self.detail = detail
-
+from gem_ros.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_ros.errors
 
 # --- time ------------------------------------------------------------------------------------------
 

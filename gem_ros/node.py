@@ -134,6 +134,13 @@ class ForecastRunner:
         frame.cache["intrinsics"] = torch.stack(ks)
 
     @torch.inference_mode()
+    def encode(self, frames: list[SyncedFrame]) -> None:
+        """Encoder features of every decoded frame not encoded yet, into ``frame.cache["features"]``."""
+        for f in frames:
+            if "features" not in f.cache:
+                f.cache["features"] = self.model.encode(f.cache["images"][None].to(self.device))
+
+    @torch.inference_mode()
     def forecast(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray) -> Forecast:
         """Run GEM on T frames (oldest first, each decoded and with a pose); encodes only uncached frames.
 
@@ -144,9 +151,7 @@ class ForecastRunner:
         from gem_core.model import GEMInput
 
         t_count, n = len(frames), len(frames[0].messages)
-        for f in frames:
-            if "features" not in f.cache:
-                f.cache["features"] = self.model.encode(f.cache["images"][None].to(self.device))
+        self.encode(frames)
         now = frames[-1]
         poses = torch.from_numpy(np.stack([f.pose for f in frames]))                       # [T, 4, 4] float64
         ego_to_current = torch.linalg.inv(poses[-1]) @ poses                                 # [T, 4, 4]
@@ -174,7 +179,9 @@ class ForecastRunner:
                            backend=self.splat_backend)
         t_index = occ.indices[:, 1].cpu().numpy()
         centres, labels, prob = occ.centres.cpu().numpy(), occ.labels.cpu().numpy(), occ.probability.cpu().numpy()
-        return [(centres[t_index == i], labels[t_index == i], prob[t_index == i]) for i in range(len(times_s))]
+        # The voxels come ordered by time index: cut them into per-time views, no masks over all of them.
+        bounds = np.searchsorted(t_index, np.arange(len(times_s) + 1))
+        return [(centres[a:b], labels[a:b], prob[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
 
     @torch.inference_mode()
     def plan_pose(self, forecast: Forecast, t: float) -> tuple[float, float, float]:
@@ -197,8 +204,13 @@ class GemNode(Node):
                                      output_grid(self.p))
         self.runner.warm_up()
         if self.runner.randomly_initialised:
-            for line in ("!" * 72, "gem_node: parameter 'checkpoint' is empty: running a RANDOMLY INITIALISED GEM.",
-                         "Its occupancy and plan are meaningless; pass checkpoint:=<file from gem-train>.", "!" * 72):
+            why = ("the shipped model models/gem_small_synth.pt is not installed" if self.p.preset == "SMALL"
+                   and not self.p.model_num_gaussians and tuple(self.p.model_image_size) == (0, 0)
+                   else f"the shipped model fits only preset SMALL without overrides (this node: preset "
+                        f"{self.p.preset}, Q={self.cfg.num_gaussians}, image {list(self.cfg.image_size)})")
+            for line in ("!" * 72, f"gem_node: no checkpoint given and {why}:",
+                         "running a RANDOMLY INITIALISED GEM. Its occupancy and plan are meaningless;",
+                         "pass checkpoint:=<file from gem-train>.", "!" * 72):
                 log.warning(line)
         n = self.cfg.num_cameras
         self.camera_names = [str(f) for f in self.p.camera_frames]
@@ -223,6 +235,7 @@ class GemNode(Node):
         self.latencies: list[float] = []
         self.resets = 0
         self.forecast: Forecast | None = None
+        self.last_outputs: list[str] = []         # what the last inference computed and published
 
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
@@ -262,6 +275,8 @@ class GemNode(Node):
             self.create_timer(1.0 / self.p.inference_rate, self._trigger, callback_group=timers)
 
         self._wake = threading.Condition(self.lock)
+        self._service_active = 0                  # query-service calls running now
+        self._service_idle = threading.Condition(self.lock)
         self._work_pending = False
         self._stopping = False
         self._last_inferred_ns: int | None = None
@@ -444,29 +459,60 @@ class GemNode(Node):
         raw = self.p.image_transport == "raw"
         for f in frames:
             self.runner.decode(f, infos, raw)
+        # The work is done in steps (encode, refine, one splat per horizon); between steps the worker lets a
+        # pending query-service call run first, so that a query waits for at most one step, not a whole
+        # inference (both share the same few cores).
+        self._yield_to_service()
+        self.runner.encode(frames)
+        self._yield_to_service()
         forecast = self.runner.forecast(frames, cam_to_ego)
         with self.lock:
             self.forecast = forecast
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
-        clouds = self.runner.occupancy(forecast, list(self.p.horizons), self.p.min_probability)
-        for pub, (centres, labels, prob) in zip(self.cloud_pubs, clouds):
+        wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
+        for h, pub in wanted:  # each cloud goes out as soon as it is ready
+            self._yield_to_service()
+            (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability)
             pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
         latency = time.monotonic() - ready_wall
         plan_times = [k * self.cfg.frame_dt for k in range(self.cfg.num_waypoints + 1)]
         poses = np.array([self.runner.plan_pose(forecast, t) for t in plan_times])
         self.plan_pub.publish(conv.plan_path(header, poses))
-        if self.world_pub is not None:
+        outputs = [f"occupancy/{horizon_topic_suffix(h)}" for h, _ in wanted] + ["plan"]
+        if self.world_pub is not None and self._wanted(self.world_pub):
             self.world_pub.publish(conv.gaussian_world_msg(header, forecast.world, forecast.horizon))
-        if self.marker_pub is not None:
+            outputs.append("gaussians")
+        if self.marker_pub is not None and self._wanted(self.marker_pub):
             self.marker_pub.publish(conv.gaussian_markers(header, forecast.world, self.p.max_markers))
+            outputs.append("gaussian_markers")
         with self.lock:
+            self.last_outputs = outputs
             self.inferences += 1
             self.latencies = (self.latencies + [latency])[-50:]
             for stamp in [s for s in self.frame_ready_wall if s <= forecast.observation_ns]:
                 del self.frame_ready_wall[stamp]
 
+    def _yield_to_service(self, timeout: float = 0.5) -> None:
+        """Wait (at most ``timeout`` s) while query-service calls are running."""
+        with self.lock:
+            self._service_idle.wait_for(lambda: self._service_active == 0, timeout=timeout)
+
+    def _wanted(self, pub) -> bool:
+        """Whether to compute and publish on ``pub`` now (always, unless lazy_publishing and nobody listens)."""
+        return not self.p.lazy_publishing or pub.get_subscription_count() > 0
+
     # --- service ---------------------------------------------------------------------------------------
     def _on_query(self, request, response):
+        with self.lock:
+            self._service_active += 1
+        try:
+            return self._answer_query(request, response)
+        finally:
+            with self.lock:
+                self._service_active -= 1
+                self._service_idle.notify_all()
+
+    def _answer_query(self, request, response):
         with self.lock:
             forecast = self.forecast
         response.success = False
@@ -527,6 +573,7 @@ class GemNode(Node):
                 "last_latency_ms": f"{lat[-1] * 1e3:.1f}" if lat else "",
                 "mean_latency_ms": f"{sum(lat) / len(lat) * 1e3:.1f}" if lat else "",
                 "stale_cameras": ",".join(stale),
+                "last_outputs": ",".join(self.last_outputs),
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
             }
         for reason in RejectReason:

@@ -97,6 +97,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "publish_gaussians": (True, "Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference."),
     "publish_markers": (True, "Publish ~/gaussian_markers (visualization_msgs/MarkerArray)."),
     "max_markers": (500, "Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each)."),
+    "lazy_publishing": (True, "Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic "
+                              "has subscribers (as image_transport does); the plan, the diagnostics and the world "
+                              "kept for the query service are always updated. false = always publish everything."),
     "camera_timeout": (1.0, "s (wall clock) without a message before a camera is reported stale."),
     "time_jump_threshold": (1.0, "s: a stamp this far behind the newest one seen is a time jump backwards "
                                  "(e.g. a bag loop): the history is reset."),
@@ -136,6 +139,7 @@ class NodeParams:
     publish_gaussians: bool
     publish_markers: bool
     max_markers: int
+    lazy_publishing: bool
     camera_timeout: float
     time_jump_threshold: float
     diagnostics_period: float

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from gem_ros.conversions import InputRejected, RejectReason
+from gem_ros.errors import InputRejected, RejectReason
 
 NS = 1_000_000_000
 

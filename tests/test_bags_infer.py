@@ -1,52 +1,130 @@
-"""gem-bag-infer over a converted fixture bag, and the pure-python synchroniser / history."""
+"""gem-bag-infer over a converted fixture bag, and its input path: the live node's gem_ros.sync
+synchroniser and history (ROS-free), fed as gem_node feeds them (bags.infer.KeyframeFeed)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
+from bags import infer
 from bags import messages as m
 from bags.convert_nuscenes import main as convert_main
+from bags.infer import KeyframeFeed
 from bags.infer import main as infer_main
-from bags.sync import FrameHistory, KeyframeSynchroniser, SyncedFrame
 from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, occupancy_topic
 from bags.typestore import bag_typestore
 from gem_core.config import SMALL
+from gem_ros.errors import InputRejected, RejectReason
+from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
 MS = 1_000_000
+REPO = Path(__file__).resolve().parents[1]
 
 
-def test_synchroniser_groups_within_slop_and_drops_stragglers() -> None:
-    sync = KeyframeSynchroniser(["a", "b", "c"], slop_ns=30 * MS)
-    assert sync.add("a", 0, "a0") is None
-    assert sync.add("a", 100 * MS, "a1") is None
-    assert sync.add("b", 110 * MS, "b1") is None
-    frame = sync.add("c", 120 * MS, "c1")
-    assert frame is not None and frame.payloads == {"a": "a1", "b": "b1", "c": "c1"}
-    assert frame.stamp_ns == 120 * MS
-    assert all(not q for q in sync.queues.values())  # a0 was dropped as unmatched
-    assert sync.add("a", 200 * MS, "a2") is None and sync.add("b", 300 * MS, "b3") is None
-    assert sync.add("c", 301 * MS, "c3") is None  # a2 too far from the others: dropped, a3 awaited
-    assert sync.add("a", 305 * MS, "a3").payloads == {"a": "a3", "b": "b3", "c": "c3"}
+def test_synchroniser_groups_within_tolerance_and_drops_stragglers() -> None:
+    sync = CameraSynchroniser(3, tolerance_s=0.03)
+    assert sync.add(0, 0, "a0") is None
+    assert sync.add(0, 100 * MS, "a1") is None
+    assert sync.add(1, 110 * MS, "b1") is None
+    frame = sync.add(2, 120 * MS, "c1")
+    assert frame is not None and frame.messages == ("a1", "b1", "c1")
+    assert frame.stamp_ns == 120 * MS and frame.camera_stamps_ns == (100 * MS, 110 * MS, 120 * MS)
+    assert all(not q for q in sync.queues) and sync.unsynchronised[0] == 1  # a0 was dropped as unmatched
+    assert sync.add(0, 200 * MS, "a2") is None and sync.add(1, 300 * MS, "b3") is None
+    assert sync.add(2, 301 * MS, "c3") is None  # a2 too far from the others: no frame, a3 awaited
+    assert sync.add(0, 305 * MS, "a3").messages == ("a3", "b3", "c3")
+    assert sync.unsynchronised[0] == 2  # a2 never made a frame
+    with pytest.raises(InputRejected) as exc:  # the node's semantics: a camera's stamps must increase
+        sync.add(1, 300 * MS, "b3 again")
+    assert exc.value.reason is RejectReason.OUT_OF_ORDER
 
 
 def test_history_selects_frames_half_a_second_apart() -> None:
-    hist = FrameHistory(num_frames=5, frame_dt=0.5, tolerance=0.05)
+    hist = FrameHistory(span_s=2.0, frame_dt=0.5, num_frames=5, tolerance_s=0.05)
     for i in range(30):  # 12 Hz
-        hist.push(SyncedFrame(int(i * 1e9 / 12), {}, {}))
+        hist.add(SyncedFrame(int(i * NS / 12), (), ()))
         if i == 20:
             assert hist.select() is None  # 1.67 s: not yet 2 s of history
     picked = hist.select()
-    assert picked is not None
+    assert picked is not None and len(picked) == 5 and picked[-1] is hist.newest
     stamps = np.array([f.stamp_ns for f in picked]) * 1e-9
     np.testing.assert_allclose(np.diff(stamps), 0.5, atol=0.05)
-    assert hist.frames[-1].stamp_ns - hist.frames[0].stamp_ns <= hist.span_ns
-    hist.push(SyncedFrame(0, {}, {}))  # time went backwards (a looped bag): history restarts
-    assert len(hist.frames) == 1
+    assert hist.frames[-1].stamp_ns - hist.frames[0].stamp_ns <= hist.span_ns + hist.tolerance_ns
+    with pytest.raises(InputRejected) as exc:  # the history itself rejects going back; KeyframeFeed resets it
+        hist.add(SyncedFrame(0, (), ()))
+    assert exc.value.reason is RejectReason.OUT_OF_ORDER
+
+
+def _feed_12hz(feed: KeyframeFeed, start_s: float, seconds: float, num_cameras: int = 1
+               ) -> list[tuple[float, list[SyncedFrame]]]:
+    """Feed 12 Hz camera messages (camera k 5 ms after camera 0); returns (time s, frames) per inference."""
+    out = []
+    for i in range(int(round(seconds * 12))):
+        t = start_s + i / 12
+        for k in range(num_cameras):
+            frames = feed.add(k, int(round(t * NS)) + k * 5 * MS, f"{k}@{t:.3f}")
+            if frames is not None:
+                out.append((t, frames))
+    return out
+
+
+def test_feed_infers_on_keyframes_every_frame_dt_once_the_history_is_full() -> None:
+    feed = KeyframeFeed(SMALL, num_cameras=6)
+    runs = _feed_12hz(feed, 10.0, 4.0, num_cameras=6)
+    times = np.array([t for t, _ in runs])
+    np.testing.assert_allclose(times, 10.0 + 2.0 + 0.5 * np.arange(len(times)), atol=1e-6)  # 2 s of history first
+    assert len(runs) == 4  # keyframes at 12.0, 12.5, 13.0, 13.5 s
+    for _, frames in runs:
+        assert len(frames) == SMALL.num_history
+        assert all(len(f.messages) == 6 for f in frames)
+        np.testing.assert_allclose(np.diff([f.stamp_ns for f in frames]) / NS, SMALL.frame_dt, atol=1e-6)
+    kept = np.diff([f.stamp_ns for f in feed.history.frames]) / NS  # only keyframes enter the history
+    np.testing.assert_allclose(kept, SMALL.frame_dt, atol=1e-6)
+    assert not feed.rejected and feed.resets == 0
+
+
+def test_feed_resets_on_a_looped_bag_and_counts_out_of_order_stamps() -> None:
+    feed = KeyframeFeed(SMALL, num_cameras=1)
+    assert len(_feed_12hz(feed, 10.0, 3.0)) == 2
+    assert feed.add(0, int(12.5 * NS), "late") is None  # 0.42 s back: out of order, counted, no reset
+    assert feed.rejected == {RejectReason.OUT_OF_ORDER: 1} and feed.resets == 0
+    runs = _feed_12hz(feed, 10.0, 3.0)  # the bag loops: time jumps back 2.9 s
+    assert feed.resets == 1 and feed.rejected[RejectReason.TIME_JUMP_BACK] == 1
+    assert [round(t, 3) for t, _ in runs] == [12.0, 12.5]  # a fresh 2 s of history before inferring again
+    assert all(f.stamp_ns >= 10 * NS for _, frames in runs for f in frames)
+    assert len(feed.history) == 5
+
+
+def test_feed_rejects_frames_without_odometry() -> None:
+    feed = KeyframeFeed(SMALL, num_cameras=1, pose_of=lambda ns: np.eye(4) if ns >= 11 * NS else None)
+    runs = _feed_12hz(feed, 10.0, 4.0)
+    assert feed.rejected[RejectReason.NO_ODOMETRY] == 12  # the first second of frames
+    assert [round(t, 3) for t, _ in runs] == [13.0, 13.5]
+    assert all(f.pose is not None for _, frames in runs for f in frames)
+
+
+def test_feed_defaults_are_the_nodes() -> None:
+    pytest.importorskip("rclpy")
+    from gem_ros.params import PARAMETERS
+
+    for name, value in [("sync_tolerance", infer.SYNC_TOLERANCE), ("history_length", infer.HISTORY_LENGTH),
+                        ("history_tolerance", infer.HISTORY_TOLERANCE), ("odom_tolerance", infer.ODOM_TOLERANCE),
+                        ("time_jump_threshold", infer.TIME_JUMP_THRESHOLD),
+                        ("keyframe_rate", 1 / SMALL.frame_dt)]:
+        assert PARAMETERS[name][0] == value, name
+    assert PARAMETERS["inference_trigger"][0] == "keyframe"
+
+
+def test_bag_infer_needs_no_rclpy() -> None:
+    code = ("import sys; sys.modules['rclpy'] = None; sys.modules['sensor_msgs'] = None; "
+            "import bags.infer, gem_ros.sync")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +139,10 @@ def test_bag_infer_writes_forecasts_and_scores(bag: Path, tmp_path: Path, capsys
     pytest.importorskip("gem_core.model")
     rc = infer_main([str(bag), "--out", str(tmp_path), "--preset", "SMALL", "--horizons", "0.5", "1.0",
                      "--max-inferences", "1", "--quiet", "--min-probability", "0.0"])
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert rc == 0, out
+    assert "rejected input" not in captured.err  # a clean converted bag: every camera message in order
     assert "1 forecasts" in out
     assert "Occupancy forecasting" in out and "mIoU" in out  # gem-eval's tables: the bag holds GT
     result = tmp_path / f"{bag.name}_gem"

@@ -38,11 +38,19 @@ def test_faults_are_counted_and_the_node_survives():
         probe.publish_camera_infos(rig, T0)
         time.sleep(0.3)
         stamp = T0
-        for _ in range(5):  # a full history -> one forecast
+        # A full history (5 keyframes) -> one forecast. A first frame may arrive before DDS has matched every
+        # CameraInfo reader (best-effort sensor QoS, on a loaded machine): then it is rejected (no_camera_info)
+        # and later frames complete the history.
+        for k in range(12):
             probe.publish_frame(rig, stamp)
             stamp += HALF
             time.sleep(0.15)
-        assert probe.wait_for(lambda: probe.count("/gem_node/plan") >= 1, 90.0), node.output()
+            if k >= 4 and probe.wait_for(lambda: probe.count("/gem_node/plan") >= 1, 5.0 if k < 11 else 90.0):
+                break
+        assert probe.count("/gem_node/plan") >= 1, node.output()
+        # lazy_publishing (default): nobody subscribes to the clouds, ~/gaussians or the markers -> only the plan.
+        diag = _wait_diag(probe, lambda d: d.get("last_outputs", "") != "")
+        assert diag["last_outputs"] == "plan", diag
 
         # Undecodable JPEG, unknown format, wrong size: each on one camera of one keyframe.
         probe.publish_frame(rig, stamp, images={0: rig.image_msg(0, stamp, data=b"\xff\xd8 not a jpeg")})

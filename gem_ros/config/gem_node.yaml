@@ -96,6 +96,10 @@ gem_node:
     publish_markers: true
     # Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each).
     max_markers: 500
+    # Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic has subscribers
+    # (as image_transport does); the plan, the diagnostics and the world kept for the query service are
+    # always updated. false = always publish everything.
+    lazy_publishing: true
     # s (wall clock) without a message before a camera is reported stale.
     camera_timeout: 1.0
     # s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the
