@@ -16,6 +16,8 @@ Run: ``ros2 run gem_ros gem_node --ros-args --params-file gem_ros/config/gem_nod
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import importlib.util
 import math
 import sys
@@ -51,6 +53,27 @@ from gem_ros.params import (NodeParams, ParameterError, declare_node_params, hor
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
+
+
+def _release_free_memory() -> None:
+    """Hand freed heap pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    Every inference allocates and frees tens of MB in sizes that vary with the forecast (clouds of
+    different lengths, from several threads); glibc keeps such freed chunks in its per-thread arenas, so
+    without a trim the resident size creeps up over hours although nothing is leaked.
+    """
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC = None
 
 
 @dataclass(frozen=True)
@@ -491,6 +514,9 @@ class GemNode(Node):
             self.latencies = (self.latencies + [latency])[-50:]
             for stamp in [s for s in self.frame_ready_wall if s <= forecast.observation_ns]:
                 del self.frame_ready_wall[stamp]
+            trim = self.inferences % 20 == 0
+        if trim:
+            _release_free_memory()
 
     def _yield_to_service(self, timeout: float = 0.5) -> None:
         """Wait (at most ``timeout`` s) while query-service calls are running."""

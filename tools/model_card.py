@@ -49,7 +49,25 @@ def score(model, data: str, split: str, baseline: str = "none", method: str = ""
         dataset = Subset(dataset, list(range(0, len(dataset), stride)))
     with torch.no_grad():
         report = evaluate_model(model, dataset, baseline=baseline, method=method)
-    return report.to_dict()
+    out = report.to_dict()
+    out["dynamic"] = dynamic_scores(report.occupancy.confusion)
+    return out
+
+
+def dynamic_scores(confusion: torch.Tensor) -> dict:
+    """Mean IoU over the dynamic classes (car, truck, bus, trailer, construction_vehicle, motorcycle, bicycle,
+    pedestrian) that have ground-truth voxels, per step and at 1 s / 2 s / 3 s (steps 2, 4, 6)."""
+    from gem_core.classes import CLASS_NAMES, DYNAMIC_CLASSES
+    from gem_core.metrics import per_class_iou
+
+    per_step, present = [], set()
+    for k in range(confusion.shape[0]):
+        iou = per_class_iou(confusion[k])
+        classes = [c for c in DYNAMIC_CLASSES if confusion[k][c].sum() > 0]
+        present.update(classes)
+        per_step.append(float(sum(float(iou[c]) for c in classes) / len(classes)) if classes else None)
+    return {"classes": [CLASS_NAMES[c] for c in sorted(present)], "miou_per_step": per_step,
+            "1s": per_step[1], "2s": per_step[3], "3s": per_step[5]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,10 +92,19 @@ def main(argv: list[str] | None = None) -> int:
     rows["copy last GT"] = score(None, args.data, "val", "copy-last", method="copy last GT", stride=k)
     for scores in rows.values():
         print(format_tables(scores))
+    print("dynamic classes (" + ", ".join(rows["motion off"]["dynamic"]["classes"]) + "), mean IoU %:")
+    for name, scores in rows.items():
+        d = scores["dynamic"]
+        print(f"  {name:<22} " + "   ".join(f"{h[0]} s " + ("   n/a" if d[h] is None else f"{100 * d[h]:6.2f}")
+                                           for h in ("1s", "2s", "3s")))
+    model_d, off_d = rows["GEM SMALL (shipped)"]["dynamic"], rows["motion off"]["dynamic"]
+    beats = {h: model_d[h] is not None and off_d[h] is not None and model_d[h] > off_d[h] for h in ("2s", "3s")}
+    print(f"shipped model beats motion-off on the dynamic classes: 2 s {beats['2s']}, 3 s {beats['3s']}")
     out = Path(args.out)
     card = json.loads(out.read_text()) if out.is_file() else {}
     card["heldout_val"] = rows
     card["heldout_val_stride"] = k
+    card["beats_motion_off_dynamic"] = beats
     if not args.skip_fixed:
         with tempfile.TemporaryDirectory() as tmp:
             heldout = generate_heldout_scene(Path(tmp) / "heldout")
