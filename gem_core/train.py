@@ -37,7 +37,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from gem_core.checkpoint import load_checkpoint, save_checkpoint
-from gem_core.classes import NUM_CLASSES
+from gem_core.classes import FREE, NUM_CLASSES
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig, TrainConfig
 from gem_core.losses import LossTerms, coarsen_labels, gem_loss
 
@@ -235,12 +235,15 @@ def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
 
 def balanced_class_weights(dataset: Dataset, label_grid: GridConfig, model_grid: GridConfig, every: int = 8,
                            max_weight: float = 20.0) -> tuple[float, ...]:
-    """CE class weights from the training labels: w_c = clip(sqrt(f_max / f_c), 1, max_weight).
+    """CE class weights from the training labels: w_c = clip(sqrt(f_ref / f_c), 1, max_weight), free = 1.
 
     f_c is the frequency of class c among the camera-visible voxels of the supervision grid (labels
-    coarsened as in training) of every ``every``-th sample's current keyframe; f_max is the most frequent
-    class (free space, weight 1). Classes never seen get weight 1. Inverse square-root frequency lifts
-    the rare dynamic classes (cars are ~0.5 % of visible voxels) without letting them swamp the loss.
+    coarsened as in training) of every ``every``-th sample's current keyframe; f_ref is the most frequent
+    *occupied* class (typically driveable surface, weight 1). Free space and classes never seen get weight
+    1. Inverse square-root frequency lifts the rare classes (cars are ~0.5 % of visible voxels, 1/12 of
+    the road) without letting them swamp the loss; measuring against the most frequent occupied class
+    rather than free space keeps the occupied-versus-free balance of the unweighted loss (weighting every
+    occupied class up against free space makes the model over-predict occupancy).
 
     Args:
         dataset: an OccDataset (or a Subset of one).
@@ -263,7 +266,11 @@ def balanced_class_weights(dataset: Dataset, label_grid: GridConfig, model_grid:
     if counts.sum() == 0:
         raise ValueError("balanced_class_weights: no camera-visible voxel in the sampled labels")
     freq = counts / counts.sum()
-    weights = np.where(freq > 0, np.sqrt(freq.max() / np.maximum(freq, 1e-12)), 1.0)
+    occupied = np.arange(NUM_CLASSES) != FREE
+    ref = freq[occupied].max()
+    if ref == 0:
+        raise ValueError("balanced_class_weights: no occupied camera-visible voxel in the sampled labels")
+    weights = np.where((freq > 0) & occupied, np.sqrt(ref / np.maximum(freq, 1e-12)), 1.0)
     return tuple(float(round(w, 4)) for w in np.clip(weights, 1.0, max_weight))
 
 
