@@ -5,7 +5,9 @@ odometry, stamps 0.5 s apart, looping back in time every ``--loop`` seconds like
 ``--duration`` seconds, and measures:
 
 - end-to-end latency: wall time from publishing the newest camera message of a keyframe to receiving
-  the last of its occupancy clouds (all horizons);
+  the last of its occupancy clouds (all horizons); also the node's own figure from /diagnostics
+  (``last_latency_ms``: from the frame being complete in the node to its last cloud published), which
+  leaves out DDS delivery and this process's deserialisation of the clouds;
 - service latency of ``~/query_occupancy`` at a random t in (0, 3] s;
 - the node's VmRSS, first (after warm-up) and last sample, and the growth in percent.
 
@@ -24,7 +26,7 @@ import time
 from gem_msgs.srv import QueryOccupancy
 from sensor_msgs.msg import PointCloud2
 
-from gem_ros.harness import GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
+from gem_ros.harness import GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
 
 NS = 1_000_000_000
 
@@ -63,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     with NodeProcess(domain, ros_args) as node, GraphProbe(domain, "gem_bench") as probe:
         for topic in horizons:
             probe.subscribe(PointCloud2, topic, depth=10)
+        probe.subscribe_diagnostics()
         if not probe.wait_for_inputs_matched(120.0):
             raise SystemExit(f"gem_node did not come up:\n{node.output()}")
         sent: dict[int, float] = {}       # observation stamp -> wall time its last camera message was sent
@@ -74,26 +77,43 @@ def main(argv: list[str] | None = None) -> int:
         loop_frames = max(1, int(args.loop * 2))
         k = 0
         seen: set[int] = set()
+        arrivals: dict[int, dict[str, float]] = {}   # observation stamp -> {horizon topic: arrival time}
+        node_latency: dict[str, float] = {}          # inference count -> the node's own latency (diagnostics)
+        stage_ms: dict[str, dict[str, float]] = {}   # stage -> inference count -> ms (diagnostics)
         while time.monotonic() - start < args.duration:
             stamp = 1_000 * NS + (k % loop_frames) * NS // 2
             probe.publish_frame(rig, stamp)
             sent[stamp] = time.monotonic()
+            seen.discard(stamp)          # a looped stamp is a new observation
+            arrivals.pop(stamp, None)
             k += 1
             tick = time.monotonic() + 1.0 / args.rate
-            # Latency of every observation whose clouds have all arrived.
+            # Latency of every observation whose clouds have all arrived (they may arrive over several loop
+            # iterations: arrival times are collected per observation until the last horizon is in).
             with probe._cv:
-                per_topic = [{(m.header.stamp.sec * NS + m.header.stamp.nanosec): a
-                              for m, a in zip(probe.received[t], probe.arrival[t])} for t in horizons]
                 for t in horizons:
+                    for msg, a in zip(probe.received[t], probe.arrival[t]):
+                        arrivals.setdefault(msg.header.stamp.sec * NS + msg.header.stamp.nanosec, {})[t] = a
                     probe.received[t].clear()
                     probe.arrival[t].clear()
-            for obs in set(per_topic[0]).intersection(*per_topic[1:]):
-                if obs in sent and obs not in seen:
-                    e2e.append(max(d[obs] for d in per_topic) - sent[obs])
-                    seen.add(obs)
+                diags, probe.received["/diagnostics"][:] = list(probe.received["/diagnostics"]), []
+            for obs, got in list(arrivals.items()):
+                if len(got) == len(horizons):
+                    if obs in sent and obs not in seen:
+                        e2e.append(max(got.values()) - sent[obs])
+                        seen.add(obs)
+                    del arrivals[obs]
+            for msg in diags:
+                values = diagnostic_values(msg)
+                if values.get("last_latency_ms"):
+                    node_latency[values.get("inferences", "")] = float(values["last_latency_ms"]) / 1e3
+                    for item in filter(None, values.get("last_stage_ms", "").split(",")):
+                        name, ms = item.split("=")
+                        stage_ms.setdefault(name, {})[values.get("inferences", "")] = float(ms)
             if len(seen) > 1000:
                 seen.clear()
             sent = {s: w for s, w in sent.items() if time.monotonic() - w < 30.0}
+            arrivals = {o: g for o, g in arrivals.items() if o in sent}
             if k % 4 == 0 and e2e:
                 t0 = time.monotonic()
                 resp = probe.call(QueryOccupancy, "/gem_node/query_occupancy",
@@ -114,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
                 "forecasts_measured": len(e2e),
                 "e2e_ms_mean": round(statistics.fmean(e2e) * 1e3, 1) if e2e else None,
                 "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "e2e_ms_p95": round(_pct(e2e, 0.95) * 1e3, 1),
+                "node_inferences": len(node_latency),
+                "node_latency_ms_p50": round(_pct(list(node_latency.values()), 0.5) * 1e3, 1),
+                "node_stage_ms_p50": {k: round(_pct(list(v.values()), 0.5), 1) for k, v in stage_ms.items()},
                 "service_calls": len(service),
                 "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1), "service_ms_p95": round(_pct(service, 0.95) * 1e3, 1),
                 "rss_first_mib": round(rss[0][1] / 1024, 1) if rss else None,

@@ -259,6 +259,7 @@ class GemNode(Node):
         self.resets = 0
         self.forecast: Forecast | None = None
         self.last_outputs: list[str] = []         # what the last inference computed and published
+        self.last_stages: dict[str, float] = {}   # seconds per stage of the last inference
 
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
@@ -480,23 +481,35 @@ class GemNode(Node):
     def _infer_and_publish(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray,
                            infos: list, ready_wall: float) -> None:
         raw = self.p.image_transport == "raw"
+        stages: dict[str, float] = {}
+        t0 = time.monotonic()
         for f in frames:
             self.runner.decode(f, infos, raw)
+        stages["decode"] = time.monotonic() - t0
         # The work is done in steps (encode, refine, one splat per horizon); between steps the worker lets a
         # pending query-service call run first, so that a query waits for at most one step, not a whole
         # inference (both share the same few cores).
         self._yield_to_service()
+        t0 = time.monotonic()
         self.runner.encode(frames)
+        stages["encode"] = time.monotonic() - t0
         self._yield_to_service()
+        t0 = time.monotonic()
         forecast = self.runner.forecast(frames, cam_to_ego)
+        stages["refine"] = time.monotonic() - t0
         with self.lock:
             self.forecast = forecast
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
+        stages["splat"] = stages["publish"] = 0.0
         for h, pub in wanted:  # each cloud goes out as soon as it is ready
             self._yield_to_service()
+            t0 = time.monotonic()
             (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability)
+            t1 = time.monotonic()
             pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
+            stages["splat"] += t1 - t0
+            stages["publish"] += time.monotonic() - t1
         latency = time.monotonic() - ready_wall
         plan_times = [k * self.cfg.frame_dt for k in range(self.cfg.num_waypoints + 1)]
         poses = np.array([self.runner.plan_pose(forecast, t) for t in plan_times])
@@ -510,6 +523,7 @@ class GemNode(Node):
             outputs.append("gaussian_markers")
         with self.lock:
             self.last_outputs = outputs
+            self.last_stages = stages
             self.inferences += 1
             self.latencies = (self.latencies + [latency])[-50:]
             for stamp in [s for s in self.frame_ready_wall if s <= forecast.observation_ns]:
@@ -600,6 +614,7 @@ class GemNode(Node):
                 "mean_latency_ms": f"{sum(lat) / len(lat) * 1e3:.1f}" if lat else "",
                 "stale_cameras": ",".join(stale),
                 "last_outputs": ",".join(self.last_outputs),
+                "last_stage_ms": ",".join(f"{k}={v * 1e3:.0f}" for k, v in self.last_stages.items()),
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
             }
         for reason in RejectReason:

@@ -57,8 +57,14 @@ def _cpu_signature() -> str:
     return platform.machine() + "".join(lines)
 
 
+# -march=native: the kernel's lanes vectorise for this CPU; -mprefer-vector-width=512: use the full AVX-512
+# width where the CPU has it (GCC otherwise prefers 256-bit vectors on these cores); ignored elsewhere.
+_FLAGS = ("-O3", "-fopenmp", "-ffp-contract=fast") + (
+    ("-march=native", "-mprefer-vector-width=512") if platform.machine() in ("x86_64", "AMD64") else ())
+
+
 def _extension_name() -> str:
-    digest = hashlib.sha1(_SOURCE.read_bytes() + _cpu_signature().encode()).hexdigest()[:10]
+    digest = hashlib.sha1(_SOURCE.read_bytes() + _cpu_signature().encode() + " ".join(_FLAGS).encode()).hexdigest()[:10]
     return f"gem_splat_cpu_{digest}"
 
 
@@ -133,9 +139,7 @@ def compile_cpu_splat(verbose: bool = False) -> ModuleType:
                 return _import_library(library)
             except (ImportError, OSError):
                 library.unlink()  # ninja would consider it up to date
-        flags = ["-O3", "-fopenmp", "-ffp-contract=fast"]
-        if platform.machine() in ("x86_64", "AMD64"):
-            flags.append("-march=native")
+        flags = list(_FLAGS)
         return torch_load(name=_extension_name(), sources=[str(_SOURCE)], extra_cflags=flags,
                           extra_ldflags=["-fopenmp"], build_directory=str(directory), verbose=verbose)
 

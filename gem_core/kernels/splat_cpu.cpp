@@ -463,7 +463,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
       std::vector<int32_t> slot(slab);           // index into the kept voxels, -1 if not kept
       std::vector<int32_t> row_lo(kTile * g.Y), row_hi(kTile * g.Y);  // kept k range of row (i - xlo, j)
       // Class sums are kept in rows padded to kPadded entries (zeros beyond C): whole vectors, no scalar tail.
-      constexpr int64_t kPadded = 24;
+      constexpr int64_t kPadded = 32;
       const int64_t W = C <= kPadded ? kPadded : C;
       std::vector<scalar_t> c(W, scalar_t(0)), mix, sem(C);
       for (int64_t w = s; w < e; ++w) {
