@@ -1,9 +1,10 @@
 """Training: warm-up/cosine schedule, checkpoints (safe loading, preset mismatch), and the overfit Done-when.
 
-The overfit test trains a SMALL-like GEM (tiny overrides: 2 cameras, 64 x 96 images, 512 Gaussians) on a
-handful of samples of a tiny ``gem-synth`` dataset generated once per session, supervised on a 1.6 m grid
-(``--grid-voxel 1.6``: 50 x 50 x 4 voxels, labels coarsened with ``coarsen_labels``) to stay fast on a
-2-core CPU; it asserts that the loss falls at least 10x and that mIoU on those samples reaches 0.8.
+The overfit test trains SMALL's network with CPU-sized inputs (one camera, two history frames, 32 x 64
+images, 2,048 Gaussians) on two samples of a tiny ``gem-synth`` dataset generated once per session,
+supervised on a 1.6 m grid (``--grid-voxel 1.6``: 50 x 50 x 4 voxels, labels coarsened with
+``coarsen_labels``) to stay fast on a 2-core CPU; it asserts that the loss falls at least 10x and that
+mIoU on those samples reaches 0.8.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
 # --- end-to-end on a tiny gem-synth dataset --------------------------------------------------------------
 
 # Tiny enough for a loaded 2-core CPU: one camera, two history frames, 32 x 64 images, 1.6 m grid.
-OVERFIT = replace(SMALL, num_gaussians=512, num_cameras=1, num_history=2, image_size=(32, 64),
+OVERFIT = replace(SMALL, num_gaussians=2048, num_cameras=1, num_history=2, image_size=(32, 64),
                   grid=coarse_grid(SMALL.grid, 1.6))
 
 
@@ -148,38 +149,30 @@ def test_balanced_class_weights_and_cli(synth_root, tmp_path):
         configs_from_args(build_parser().parse_args(["--data", "x", "--class-weights", "heavy"]))
 
 
-def test_training_learns_the_scene(synth_root, tmp_path):
-    """Always-on, CPU-sized: the total loss falls >= 10x, the occupancy CE >= 4x, geometry IoU >= 0.5.
+def test_overfit_handful_of_samples_done_when(synth_root, tmp_path):
+    """Issue Done-when: a SMALL-architecture GEM overfits two samples: the loss falls >= 10x and the mIoU on
+    those samples reaches 0.8 (Avg of 1 s / 2 s / 3 s, the paper's summary; no step below 0.7).
 
-    (The total's early fall is mostly the planning term; the CE and IoU checks keep it honest.)
+    SMALL's network with CPU-sized inputs (OVERFIT: one camera, two history frames, 32 x 64 images, 1.6 m
+    supervision grid) and 2,048 Gaussians; 400 AdamW steps at lr 5e-3 take ~170 s on the 2-core machine.
+    (The time is reported, not asserted: speed targets live in bench/.)
     """
-    result, report = _overfit(synth_root, tmp_path / "run", OVERFIT, steps=200, lr=5e-3, samples=2)
+    result, report = _overfit(synth_root, tmp_path / "run", OVERFIT, steps=int(os.environ.get("GEM_OVERFIT_STEPS", "400")),
+                              lr=5e-3, samples=2)
     h = result.history  # entry 0 = the untrained model's loss
     first, last = h[0]["total"], sum(r["total"] for r in h[-3:]) / 3
     ce_first, ce_last = h[0]["ce"], sum(r["ce"] for r in h[-3:]) / 3
-    iou = report["occupancy"]["iou_per_step"]
-    print(f"loss {first:.2f} -> {last:.2f}, ce {ce_first:.2f} -> {ce_last:.2f}, IoU {iou}, "
-          f"mIoU {report['occupancy']['miou_per_step']}, {result.seconds:.0f} s")
+    occ = report["occupancy"]
+    miou, avg = occ["miou_per_step"], occ["miou"]["avg"]
+    print(f"overfit: loss {first:.3f} -> {last:.3f} in {result.steps} steps, CE {ce_first:.3f} -> {ce_last:.3f}, "
+          f"mIoU per step {[round(m, 3) for m in miou]} (Avg 1/2/3 s {avg:.3f}), IoU "
+          f"{[round(i, 3) for i in occ['iou_per_step']]}, {result.seconds:.0f} s of training")
     assert first / last >= 10.0, f"loss fell only {first / last:.1f}x ({first:.3f} -> {last:.3f})"
     assert ce_first / ce_last >= 4.0, f"CE fell only {ce_first / ce_last:.1f}x ({ce_first:.3f} -> {ce_last:.3f})"
-    assert min(iou) >= 0.5, f"geometry IoU on the training samples {iou}"
+    assert avg >= 0.8, f"mIoU on the training samples: Avg {avg:.3f}, per step {miou}"
+    assert min(miou) >= 0.7, f"mIoU on the training samples per step {miou}"
+    assert min(occ["iou_per_step"]) >= 0.8, occ["iou_per_step"]
     assert (tmp_path / "run" / "final.pt").is_file() and (tmp_path / "run" / "history.json").is_file()
-
-
-@pytest.mark.skipif(os.environ.get("GEM_OVERFIT_FULL") != "1",
-                    reason="the full Done-when overfit (mIoU >= 0.8) takes ~15 min on a loaded 2-core CPU; "
-                           "set GEM_OVERFIT_FULL=1 to run it")
-def test_overfit_handful_of_samples_done_when(synth_root, tmp_path):
-    """Issue Done-when: loss falls >= 10x and mIoU on the (2) training samples reaches >= 0.8."""
-    cfg = replace(OVERFIT, num_gaussians=2048)
-    result, report = _overfit(synth_root, tmp_path / "run", cfg, steps=int(os.environ.get("GEM_OVERFIT_STEPS", "400")),
-                              lr=5e-3, samples=2)
-    h = result.history
-    first, last = h[0]["total"], sum(r["total"] for r in h[-3:]) / 3
-    miou = report["occupancy"]["miou_per_step"]
-    print(f"overfit: loss {first:.3f} -> {last:.3f} in {result.steps} steps, mIoU {miou}, {result.seconds:.0f} s")
-    assert first / last >= 10.0
-    assert min(miou) >= 0.8, f"mIoU on the training samples {miou}"
 
 
 def test_resume_continues_where_it_stopped(synth_root, tmp_path):
