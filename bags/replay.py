@@ -173,7 +173,12 @@ class BagPlayer:
             if remaining <= 0:
                 return
             if self.clock_pub is not None:
-                self._publish_clock(int(bag_ns_at + (now - wall_start) * self.opts.rate * 1e9))
+                try:
+                    self._publish_clock(int(bag_ns_at + (now - wall_start) * self.opts.rate * 1e9))
+                except Exception:  # the context was shut down meanwhile (see play_once)
+                    if rclpy.ok():
+                        raise
+                    return
                 time.sleep(min(period, remaining))
             else:
                 time.sleep(min(0.05, remaining))
@@ -188,8 +193,13 @@ class BagPlayer:
             play_ns = max(ts, self.start_ns)
             target = wall_start + (play_ns - self.start_ns) * 1e-9 / self.opts.rate
             self._wait_until(target, self.start_ns, wall_start)
-            self._publish_clock(play_ns)
-            self.publishers[topic].publish(raw)
+            try:
+                self._publish_clock(play_ns)
+                self.publishers[topic].publish(raw)
+            except Exception:  # rclpy's RCLError "publisher's context is invalid"
+                if rclpy.ok():
+                    raise
+                break  # Ctrl-C / SIGTERM shut the context down between the ok() check and the publish
             count += 1
         self.published += count
         return count
