@@ -48,8 +48,8 @@ from gem_core.heads import plan_pose_at
 from gem_core.splat import splat_sparse
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
-from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix, model_config,
-                            output_grid)
+from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix,
+                            is_shipped_config, model_config, output_grid)
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
@@ -227,8 +227,7 @@ class GemNode(Node):
                                      output_grid(self.p))
         self.runner.warm_up()
         if self.runner.randomly_initialised:
-            why = ("the shipped model models/gem_small_synth.pt is not installed" if self.p.preset == "SMALL"
-                   and not self.p.model_num_gaussians and tuple(self.p.model_image_size) == (0, 0)
+            why = ("the shipped model models/gem_small_synth.pt is not installed" if is_shipped_config(self.p)
                    else f"the shipped model fits only preset SMALL without overrides (this node: preset "
                         f"{self.p.preset}, Q={self.cfg.num_gaussians}, image {list(self.cfg.image_size)})")
             for line in ("!" * 72, f"gem_node: no checkpoint given and {why}:",

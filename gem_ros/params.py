@@ -314,12 +314,17 @@ def shipped_checkpoint() -> Path | None:
     return next((c for c in candidates if c.is_file()), None)
 
 
+def is_shipped_config(params: NodeParams) -> bool:
+    """Whether the configuration is the shipped model's: preset SMALL without model overrides."""
+    return params.preset == "SMALL" and not params.model_num_gaussians and tuple(params.model_image_size) == (0, 0)
+
+
 def resolve_checkpoint(params: NodeParams) -> str:
     """The checkpoint the node loads: parameter 'checkpoint', or the shipped model when the parameter is
-    empty and the configuration is the shipped one (preset SMALL, no model overrides); "" = random model."""
+    empty and the configuration is the shipped one (:func:`is_shipped_config`); "" = random model."""
     if params.checkpoint:
         return params.checkpoint
-    if params.preset != "SMALL" or params.model_num_gaussians or tuple(params.model_image_size) != (0, 0):
+    if not is_shipped_config(params):
         return ""
     found = shipped_checkpoint()
     return str(found) if found is not None else ""
@@ -368,4 +373,4 @@ def horizon_topic_suffix(horizon_s: float) -> str:
 
 __all__ = ["CAMERA_CHANNELS", "PARAMETERS", "NodeParams", "ParameterError", "declare_node_params", "validate",
            "model_config", "output_grid", "horizon_topic_suffix", "SHIPPED_MODEL", "shipped_checkpoint",
-           "resolve_checkpoint"]
+           "resolve_checkpoint", "is_shipped_config"]
