@@ -10,7 +10,8 @@
 // Forward parallelises over x-slabs of the grid (each slab owns its voxels: no atomics, deterministic);
 // backward parallelises over Gaussians (each owns its gradients) and recomputes a(x).
 // sparse_forward (inference only) returns just the voxels above an occupancy threshold: pass 1 accumulates
-// T alone, pass 2 the class mixture only where the threshold holds; no dense [N, X, Y, Z, C+1] output.
+// T alone (recording each visited row's lane values a), pass 2 replays those values to accumulate the class
+// mixture only where the threshold holds (no exp recomputed); no dense [N, X, Y, Z, C+1] output.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -137,6 +138,14 @@ inline void visit_voxels(const scalar_t* mu, const scalar_t* P, scalar_t o, cons
 // inside the same box), so T *= 1 − a and sums += a·c give bitwise the same results (factors of 1 and addends
 // of 0 change nothing). A row is evaluated in fixed-width lanes over the box's whole k range (Z is small):
 // no square root or division per row and no per-voxel branch, which vectorises well.
+// Whether the (i, j) row with d²(dz) = c0 + 2 bz dz + p22 dz² can reach d² <= cutoff²: its minimum over dz,
+// c0 − bz²/p22, is tested against cutoff² with a small margin (the per-voxel test is the exact one).
+template <typename scalar_t>
+inline bool row_crosses(scalar_t c0, scalar_t bz, scalar_t p22, const Grid& g) {
+  const double disc = static_cast<double>(bz) * bz - static_cast<double>(p22) * (static_cast<double>(c0) - g.cut2);
+  return disc >= -1e-6 * static_cast<double>(p22) * g.cut2;
+}
+
 template <typename scalar_t, typename R, typename F>
 inline void visit_rows(const scalar_t* mu, const scalar_t* P, scalar_t o, const Box& b, int64_t ia, int64_t ib,
                        const Grid& g, int64_t vbase, R&& range, F&& f) {
@@ -151,10 +160,7 @@ inline void visit_rows(const scalar_t* mu, const scalar_t* P, scalar_t o, const 
       const scalar_t dy = static_cast<scalar_t>(g.y0) + (static_cast<scalar_t>(j) + scalar_t(0.5)) * vs - mu[1];
       const scalar_t c0 = p00 * dx * dx + scalar_t(2) * p01 * dx * dy + p11 * dy * dy;
       const scalar_t bz = p02 * dx + p12 * dy;
-      // min over dz of d² = c0 + 2 bz dz + p22 dz² is c0 − bz²/p22: the row misses the ellipsoid when it exceeds
-      // cutoff² (tested with a small margin; the per-voxel test below is the exact one).
-      const double disc = static_cast<double>(bz) * bz - static_cast<double>(p22) * (static_cast<double>(c0) - g.cut2);
-      if (!(disc >= -1e-6 * static_cast<double>(p22) * g.cut2)) continue;
+      if (!row_crosses(c0, bz, p22, g)) continue;
       int64_t klo = b.k0, khi = b.k1;
       if (!range(i, j, klo, khi)) continue;
       const int64_t vrow = vbase + (i * g.Y + j) * g.Z;
@@ -171,6 +177,33 @@ inline void visit_rows(const scalar_t* mu, const scalar_t* P, scalar_t o, const 
         }
         f(vrow + kc, len, static_cast<const scalar_t*>(ab));
       }
+    }
+  }
+}
+
+// Replays the rows that visit_rows (with WholeRows) visited for one Gaussian, in the same order, from the
+// lane values it recorded: ``rec`` points at the Gaussian's record (for each crossing row, a[k - k0] for k in
+// [k0, k1], k1 - k0 + 1 values) and is advanced past it. For each row, range(i, j, klo, khi) narrows the k
+// range (false skips the row) and f(v, len, a) receives voxel v = the row's voxel klo and a[0 .. len) — the
+// very values pass 1 computed, so nothing is recomputed and the results are those of visit_rows.
+template <typename scalar_t, typename R, typename F>
+inline void replay_rows(const scalar_t* mu, const scalar_t* P, const Box& b, int64_t ia, int64_t ib, const Grid& g,
+                        int64_t vbase, const scalar_t*& rec, R&& range, F&& f) {
+  const scalar_t p00 = P[0], p01 = P[1], p02 = P[2], p11 = P[3], p12 = P[4], p22 = P[5];
+  const scalar_t vs = static_cast<scalar_t>(g.vs);
+  const int64_t row_len = b.k1 - b.k0 + 1;
+  for (int64_t i = ia; i <= ib; ++i) {
+    const scalar_t dx = static_cast<scalar_t>(g.x0) + (static_cast<scalar_t>(i) + scalar_t(0.5)) * vs - mu[0];
+    for (int64_t j = b.j0; j <= b.j1; ++j) {
+      const scalar_t dy = static_cast<scalar_t>(g.y0) + (static_cast<scalar_t>(j) + scalar_t(0.5)) * vs - mu[1];
+      const scalar_t c0 = p00 * dx * dx + scalar_t(2) * p01 * dx * dy + p11 * dy * dy;
+      const scalar_t bz = p02 * dx + p12 * dy;
+      if (!row_crosses(c0, bz, p22, g)) continue;
+      const scalar_t* a = rec;
+      rec += row_len;
+      int64_t klo = b.k0, khi = b.k1;
+      if (!range(i, j, klo, khi)) continue;
+      f(vbase + (i * g.Y + j) * g.Z + klo, khi - klo + 1, a + (klo - b.k0));
     }
   }
 }
@@ -325,15 +358,6 @@ std::vector<at::Tensor> splat_forward(at::Tensor means, at::Tensor prec, at::Ten
   return {out, trans, mass};
 }
 
-// Inference-only sparse forward: the voxels with occupancy 1 - T >= min_occupancy (and T < 1), in flat order
-// n·V + (i·Y + j)·Z + k. Per work item, pass 1 accumulates only the transmittance T (one double per voxel);
-// pass 2 revisits the slab's Gaussians, skipping (i, j) rows without a kept voxel, and accumulates the mass M
-// and the class sums m_c only for the kept voxels. Every kept voxel's values are computed by exactly the same
-// operations, in the same order, as splat_forward's, so they are bitwise equal to the dense output.
-// The selection is gem_core.splat's dense one, exactly (see below); allowed: empty or a bool [C] label mask;
-// centre_x/y/z: [X], [Y], [Z] voxel-centre coordinates. Returns {index [K, 5] int64 (b, t, i, j, k) with
-// n = b·num_times + t, label [K] int64 (argmax over c of (1 - T) m_c / M), occupancy [K] (1 - T),
-// centre [K, 3]}.
 // The kernel inputs of the slices, from SlicedGaussians' own tensors, in one serial pass (no torch ops: on a
 // loaded machine every parallel torch op costs a thread wake-up of milliseconds). Checks what
 // gem_core.splat._check_inputs checks, with the same ValueError messages. Per slice g = n·Q + q: precision
@@ -402,10 +426,12 @@ SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& 
 // n = b·num_times + t, covariances [B, Q, 3, 3] with their precision [B, Q, 6], class_probs [B, Q, C + 1]
 // (the last = free, ignored).
 // Returns the voxels with occupancy 1 - T >= min_occupancy (and T < 1), in flat order
-// n·V + (i·Y + j)·Z + k. Per work item, pass 1 accumulates only the transmittance T (one double per voxel);
-// pass 2 revisits the slab's Gaussians, restricted to the k range of kept voxels of each (i, j) row, and
-// accumulates the mass M and the class sums m_c only for the kept voxels, by the same operations in the same
-// order as splat_forward (so, given the same inputs, the same values as the dense output).
+// n·V + (i·Y + j)·Z + k. Per work item, pass 1 accumulates only the transmittance T (one double per voxel) and
+// records the lane values a of every row it visits (one float per voxel of each Gaussian's crossing rows, about
+// 1 MB per x-slab for SMALL's 2 m Gaussians); pass 2 replays the slab's Gaussians from that record (no d², no
+// exp: 200 -> 140 ms for six horizons of the shipped model), restricted to the k range of kept voxels of each
+// (i, j) row, and accumulates the mass M and the class sums m_c only for the kept voxels, by the same
+// operations in the same order as splat_forward (so, given the same inputs, the same values as the dense output).
 // The selection is gem_core.splat's dense one, exactly (see below); allowed: empty or a bool [C] label mask;
 // centre_x/y/z: [X], [Y], [Z] voxel-centre coordinates. Returns {index [K, 5] int64 (b, t, i, j, k) with
 // n = b·num_times + t, label [K] int64 (argmax over c of (1 - T) m_c / M), occupancy [K] (1 - T),
@@ -466,6 +492,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
       constexpr int64_t kPadded = 32;
       const int64_t W = C <= kPadded ? kPadded : C;
       std::vector<scalar_t> c(W, scalar_t(0)), mix, sem(C);
+      std::vector<scalar_t> rec;                 // pass 1's lane values, replayed by pass 2
       for (int64_t w = s; w < e; ++w) {
         const int64_t n = w / ntiles, tile = w % ntiles;
         const int64_t xlo = tile * kTile, xhi = std::min<int64_t>(xlo + kTile, g.X) - 1;
@@ -473,7 +500,14 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
         const int64_t len = v1 - v0;
         double* trv = tr.data() - v0;
         std::fill(tr.begin(), tr.begin() + len, 1.0);
-        // Pass 1: transmittance only.
+        // Pass 1: transmittance only; the lane values a of every visited row are recorded for pass 2.
+        int64_t need = 0;
+        for (int64_t m = bins.start[w]; m < bins.start[w + 1]; ++m) {
+          const Box& b = bins.boxes[bins.members[m]];
+          need += (std::min(b.i1, xhi) - std::max(b.i0, xlo) + 1) * (b.j1 - b.j0 + 1) * (b.k1 - b.k0 + 1);
+        }
+        if (static_cast<int64_t>(rec.size()) < need) rec.resize(need);
+        scalar_t* recp = rec.data();
         for (int64_t m = bins.start[w]; m < bins.start[w + 1]; ++m) {
           const int64_t g_ = bins.members[m];
           const Box& b = bins.boxes[g_];
@@ -481,6 +515,8 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
                                n * V, WholeRows{}, [&](int64_t v, int64_t len, const scalar_t* ab) {
             double* t = trv + v;
             for (int64_t u = 0; u < len; ++u) t[u] *= 1.0 - static_cast<double>(ab[u]);
+            std::memcpy(recp, ab, len * sizeof(scalar_t));
+            recp += len;
           });
         }
         // Threshold a little loosely on the double T (the exact test, on the rounded occupancy, follows pass 2).
@@ -511,6 +547,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
           khi = std::min<int64_t>(khi, row_hi[r]);
           return klo <= khi;
         };
+        const scalar_t* replay = rec.data();
         for (int64_t m = bins.start[w]; m < bins.start[w + 1]; ++m) {
           const int64_t g_ = bins.members[m];
           const Box& b = bins.boxes[g_];
@@ -518,8 +555,8 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
           scalar_t csum = 0;
           for (int64_t cc = 0; cc < C; ++cc) { c[cc] = cg[cc]; csum += cg[cc]; }
           const scalar_t* cp = c.data();
-          visit_rows<scalar_t>(mu + 3 * g_, P + 6 * g_, op[g_], b, std::max(b.i0, xlo), std::min(b.i1, xhi), g,
-                               n * V, kept_range, [&](int64_t v, int64_t len, const scalar_t* ab) {
+          replay_rows<scalar_t>(mu + 3 * g_, P + 6 * g_, b, std::max(b.i0, xlo), std::min(b.i1, xhi), g,
+                                n * V, replay, kept_range, [&](int64_t v, int64_t len, const scalar_t* ab) {
             for (int64_t u = 0; u < len; ++u) {
               const int32_t k = slotv[v + u];
               const scalar_t a = ab[u];
