@@ -413,6 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="forecast times to publish, s")
     p.add_argument("--min-probability", type=float, default=0.5, help="occupancy threshold of the clouds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--encoder-precision", choices=("auto", "float32", "bfloat16"), default="float32",
+                   help="image encoder dtype (default %(default)s: exact; 'auto' = bfloat16 on CPUs with AMX, "
+                        "as the live node does)")
     p.add_argument("--max-inferences", type=int, default=0, help="stop after N forecasts (0 = all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -441,6 +444,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                           stacklevel=1)
             torch.manual_seed(0)
             model = GEM(cfg).to(args.device).eval()
+        from gem_core.backbone import encoder_inference_dtype
+
+        model.encoder.set_inference_dtype(encoder_inference_dtype(args.encoder_precision, args.device))
         opts = InferOptions(tuple(args.horizons), args.min_probability, args.device, args.max_inferences,
                             not args.quiet)
         path, count, report = run_inference(args.bag, args.out, model, cfg, opts, args.overwrite)

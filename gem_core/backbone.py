@@ -213,6 +213,39 @@ class FrameFeatures:
         return FrameFeatures(tuple(x.to(device) for x in self.levels), self.strides, self.image_size)
 
 
+ENCODER_PRECISIONS = ("auto", "float32", "bfloat16")
+
+
+def _cpu_has(probe: str) -> bool:
+    """torch.cpu's feature probe ``probe`` (private torch API: False where this torch lacks it)."""
+    try:
+        return bool(getattr(torch.cpu, probe)())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def encoder_inference_dtype(precision: str, device: torch.device | str) -> torch.dtype:
+    """The encoder's inference dtype for a precision setting ("auto", "float32" or "bfloat16") on ``device``.
+
+    "auto" is bfloat16 on a CPU with AMX tiles (Sapphire Rapids and later: oneDNN's bf16 convolutions are
+    ~3x faster there, and the shipped model scores the same to 0.01 points) and float32 everywhere else
+    (older CPUs emulate bf16 slowly; on CUDA float32 has not been measured against it).
+
+    Raises:
+        ValueError: an unknown setting, or bfloat16 on a CPU without bf16 support.
+    """
+    if precision not in ENCODER_PRECISIONS:
+        raise ValueError(f"encoder precision must be one of {ENCODER_PRECISIONS}, got {precision!r}")
+    dev = torch.device(device)
+    if precision == "float32":
+        return torch.float32
+    if precision == "auto":
+        return torch.bfloat16 if dev.type == "cpu" and _cpu_has("_is_amx_tile_supported") else torch.float32
+    if dev.type == "cpu" and not (_cpu_has("_is_avx512_bf16_supported") or _cpu_has("_is_amx_tile_supported")):
+        raise ValueError("encoder precision bfloat16: this CPU has neither AVX-512-BF16 nor AMX")
+    return torch.bfloat16
+
+
 class ImageEncoder(nn.Module):
     """ImageNet normalisation + ResNet + FPN: camera images of one frame -> `FrameFeatures`."""
 
@@ -222,6 +255,7 @@ class ImageEncoder(nn.Module):
         self.fpn = FPN(self.resnet.out_channels, cfg.fpn_channels)
         self.strides = tuple(cfg.fpn_strides)
         self.frozen_bn = cfg.backbone_frozen_bn
+        self.inference_dtype = torch.float32  # see set_inference_dtype
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -233,17 +267,35 @@ class ImageEncoder(nn.Module):
                     m.eval()
         return self
 
+    def set_inference_dtype(self, dtype: torch.dtype) -> ImageEncoder:
+        """Compute dtype of the ResNet + FPN in eval mode: torch.float32 (default) or torch.bfloat16.
+
+        bfloat16 runs the convolutions under ``torch.autocast`` with channels-last weights and activations
+        (oneDNN's AMX / AVX-512-BF16 kernels on CPUs that have them, ~3x faster there); the features handed on
+        are float32 again, so the refiner, the heads and the splat stay in float32. Training ignores it.
+        """
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"encoder inference dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        self.inference_dtype = dtype
+        self.to(memory_format=torch.channels_last if dtype == torch.bfloat16 else torch.contiguous_format)
+        return self
+
     def forward(self, images: Tensor) -> FrameFeatures:
         """images: [B, N, 3, H, W] RGB in [0, 1] -> `FrameFeatures` with levels [B, N, C, H/s, W/s]."""
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W] RGB in [0, 1], got shape {tuple(images.shape)}")
         b, n, _, h, w = images.shape
         x = (images.reshape(b * n, 3, h, w) - self.mean) / self.std
-        pyramid = self.fpn(self.resnet(x))
+        if self.inference_dtype != torch.float32 and not self.training:
+            with torch.autocast(device_type=x.device.type, dtype=self.inference_dtype):
+                pyramid = self.fpn(self.resnet(x.contiguous(memory_format=torch.channels_last)))
+            pyramid = tuple(p.float().contiguous() for p in pyramid)
+        else:
+            pyramid = self.fpn(self.resnet(x))
         by_stride = dict(zip((8, 16, 32), pyramid))
         levels = tuple(by_stride[s].reshape(b, n, *by_stride[s].shape[1:]) for s in self.strides)
         return FrameFeatures(levels=levels, strides=self.strides, image_size=(h, w))
 
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock", "Bottleneck", "ResNet", "FPN", "FrameFeatures",
-           "ImageEncoder"]
+__all__ = ["ENCODER_PRECISIONS", "encoder_inference_dtype", "IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock",
+           "Bottleneck", "ResNet", "FPN", "FrameFeatures", "ImageEncoder"]

@@ -100,13 +100,18 @@ class ForecastRunner:
         cfg: the model configuration.
         checkpoint: path of a gem-train checkpoint, or "" for a randomly initialised model.
         device: torch device string.
+        splat_backend: gem_core splat backend ("auto", "cpp", "torch").
+        grid: the grid of the clouds and queries (default: the model's).
+        encoder_precision: "float32", "bfloat16" or "auto" (see gem_core.backbone.encoder_inference_dtype).
 
     Raises:
-        ValueError / FileNotFoundError: the checkpoint does not exist or does not match ``cfg``.
+        ValueError / FileNotFoundError: the checkpoint does not exist or does not match ``cfg``, or the
+            encoder precision is unknown or unsupported here.
     """
 
     def __init__(self, cfg: ModelConfig, checkpoint: str, device: str, splat_backend: str = "auto",
-                 grid: GridConfig | None = None) -> None:
+                 grid: GridConfig | None = None, encoder_precision: str = "float32") -> None:
+        from gem_core.backbone import encoder_inference_dtype
         from gem_core.model import GEM
 
         self.cfg = cfg
@@ -119,6 +124,8 @@ class ForecastRunner:
             torch.manual_seed(0)
             self.model = GEM(cfg).to(self.device)
         self.model.eval()
+        self.encoder_dtype = encoder_inference_dtype(encoder_precision, self.device)
+        self.model.encoder.set_inference_dtype(self.encoder_dtype)
         self.randomly_initialised = not checkpoint
         self.splat_backend = splat_backend
         self.grid = grid or cfg.grid
@@ -224,7 +231,7 @@ class GemNode(Node):
         if self.p.num_threads:
             torch.set_num_threads(self.p.num_threads)
         self.runner = ForecastRunner(self.cfg, self.p.checkpoint, self.p.device, self.p.splat_backend,
-                                     output_grid(self.p))
+                                     output_grid(self.p), self.p.encoder_precision)
         self.runner.warm_up()
         if self.runner.randomly_initialised:
             why = ("the shipped model models/gem_small_synth.pt is not installed" if is_shipped_config(self.p)
@@ -306,7 +313,8 @@ class GemNode(Node):
         self._worker = threading.Thread(target=self._work_loop, name="gem_inference", daemon=True)
         self._worker.start()
         log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
-                 f"device {self.p.device}, trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
+                 f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}), "
+                 f"trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
 
     # --- bookkeeping ---------------------------------------------------------------------------------
     def _reject(self, exc: InputRejected, camera: int | None = None) -> None:
@@ -614,6 +622,7 @@ class GemNode(Node):
                 "stale_cameras": ",".join(stale),
                 "last_outputs": ",".join(self.last_outputs),
                 "last_stage_ms": ",".join(f"{k}={v * 1e3:.0f}" for k, v in self.last_stages.items()),
+                "encoder_dtype": str(self.runner.encoder_dtype).removeprefix("torch."),
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
             }
         for reason in RejectReason:

@@ -72,6 +72,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "model_num_gaussians": (0, "Override of the preset's number of Gaussians Q (0 = preset value)."),
     "model_image_size": ([0, 0], "Override of the preset's network input size [H, W] pixels ([0, 0] = preset)."),
     "device": ("cpu", "Torch device: 'cpu' or 'cuda' (optionally 'cuda:N')."),
+    "encoder_precision": ("auto", "Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, about 3x faster "
+                                  "there, else float32), 'float32' or 'bfloat16'. The refiner, heads and splat "
+                                  "always run in float32."),
     "splat_backend": ("auto", "gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), "
                               "'cpp' or 'torch'. The kernel is compiled (once) at start-up."),
     "output_grid": ([0.0], "Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, "
@@ -123,6 +126,7 @@ class NodeParams:
     model_num_gaussians: int
     model_image_size: tuple[int, ...]
     device: str
+    encoder_precision: str
     splat_backend: str
     output_grid: tuple[float, ...]
     num_threads: int
@@ -250,6 +254,11 @@ def validate(values: dict[str, object]) -> NodeParams:
         import torch
         if not torch.cuda.is_available():
             raise ParameterError(f"parameter 'device' is {device!r} but torch sees no CUDA device")
+    from gem_core.backbone import encoder_inference_dtype
+    try:
+        encoder_inference_dtype(str(v["encoder_precision"]), device)
+    except ValueError as exc:
+        raise ParameterError(f"parameter 'encoder_precision': {exc}") from None
     for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
                 "history_tolerance", "camera_timeout", "time_jump_threshold", "diagnostics_period"):
         x = float(v[key])  # type: ignore[arg-type]

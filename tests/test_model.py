@@ -9,7 +9,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from gem_core.backbone import FrameFeatures, ResNet
+from gem_core.backbone import FrameFeatures, ResNet, _cpu_has, encoder_inference_dtype
 from gem_core.classes import DYNAMIC_CLASSES
 from gem_core.config import PAPER, SMALL
 from gem_core.geometry import invert_transform, make_transform, transform_points, yaw_to_quat
@@ -170,6 +170,45 @@ def test_cached_and_uncached_forward_agree(fast_model: GEM) -> None:
     torch.testing.assert_close(cached.world.means, full.world.means, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(cached.world.logits, full.world.logits, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(cached.waypoints, full.waypoints, atol=1e-4, rtol=1e-4)
+
+
+def test_encoder_precision_settings() -> None:
+    assert encoder_inference_dtype("float32", "cpu") == torch.float32
+    assert encoder_inference_dtype("auto", "cpu") == (torch.bfloat16 if _cpu_has("_is_amx_tile_supported")
+                                                      else torch.float32)
+    with pytest.raises(ValueError, match="one of"):
+        encoder_inference_dtype("float16", "cpu")
+    with pytest.raises(ValueError, match="torch.float32 or torch.bfloat16"):
+        GEM(FAST).encoder.set_inference_dtype(torch.float16)
+
+
+@pytest.mark.skipif(not (_cpu_has("_is_avx512_bf16_supported") or _cpu_has("_is_amx_tile_supported")),
+                    reason="this CPU has no bf16 support")
+def test_bfloat16_encoder_features_stay_close_and_float32() -> None:
+    torch.manual_seed(0)
+    model = GEM(FAST).eval()
+    inp = GEMInput.example(FAST, image_size=TINY, seed=3)
+    with torch.no_grad():
+        ref = model.encode(inp.images[:, -1])
+        model.encoder.set_inference_dtype(encoder_inference_dtype("bfloat16", "cpu"))
+        low = model.encode(inp.images[:, -1])
+    for a, b in zip(ref.levels, low.levels):
+        assert b.dtype == torch.float32 and b.shape == a.shape and b.is_contiguous()
+        rel = ((b - a).norm() / a.norm()).item()
+        assert 0 < rel < 0.05, rel          # bf16 rounding: close, but not the float32 computation
+    # Back to float32: the same features as before.
+    model.encoder.set_inference_dtype(torch.float32)
+    with torch.no_grad():
+        again = model.encode(inp.images[:, -1])
+    for a, b in zip(ref.levels, again.levels):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    # Training ignores the setting (float32 autograd path, gradients reach the backbone).
+    model.encoder.set_inference_dtype(torch.bfloat16)
+    model.train()
+    feats = model.encode(inp.images[:, -1])
+    assert all(lv.dtype == torch.float32 for lv in feats.levels)
+    sum(lv.sum() for lv in feats.levels).backward()
+    assert model.encoder.resnet.conv1.weight.grad is not None
 
 
 def test_gradients_reach_backbone_refiner_and_heads_and_plan_is_detached() -> None:

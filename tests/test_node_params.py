@@ -62,6 +62,7 @@ def test_overrides_map_into_model_config():
     ({"model_image_size": [8, 8]}, "model_image_size"),
     ({"output_grid": [0.0, 1.0]}, "output_grid"),
     ({"splat_backend": "gpu"}, "splat_backend"),
+    ({"encoder_precision": "float16"}, "encoder_precision"),
 ])
 def test_bad_values_are_refused_with_the_reason(override, reason):
     with pytest.raises(ParameterError, match=reason):

@@ -492,7 +492,9 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
       constexpr int64_t kPadded = 32;
       const int64_t W = C <= kPadded ? kPadded : C;
       std::vector<scalar_t> c(W, scalar_t(0)), mix, sem(C);
-      std::vector<scalar_t> rec;                 // pass 1's lane values, replayed by pass 2
+      // Pass 1's lane values, replayed by pass 2: ~1 MB per work item, kept per thread across work items and
+      // calls (one allocation per thread, not a malloc/free of a large block per x-slab).
+      thread_local std::vector<scalar_t> rec;
       for (int64_t w = s; w < e; ++w) {
         const int64_t n = w / ntiles, tile = w % ntiles;
         const int64_t xlo = tile * kTile, xhi = std::min<int64_t>(xlo + kTile, g.X) - 1;

@@ -58,6 +58,9 @@ gem_node:
     model_image_size: [0, 0]
     # Torch device: 'cpu' or 'cuda' (optionally 'cuda:N').
     device: cpu
+    # Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, about 3x faster there, else float32),
+    # 'float32' or 'bfloat16'. The refiner, heads and splat always run in float32.
+    encoder_precision: auto
     # gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), 'cpp' or 'torch'.
     # The kernel is compiled (once) at start-up.
     splat_backend: auto
