@@ -255,7 +255,8 @@ class ImageEncoder(nn.Module):
         self.fpn = FPN(self.resnet.out_channels, cfg.fpn_channels)
         self.strides = tuple(cfg.fpn_strides)
         self.frozen_bn = cfg.backbone_frozen_bn
-        self.inference_dtype = torch.float32  # see set_inference_dtype
+        self.inference_dtype = torch.float32  # see set_inference_dtype / set_training_dtype
+        self.training_dtype = torch.float32
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -272,13 +273,27 @@ class ImageEncoder(nn.Module):
 
         bfloat16 runs the convolutions under ``torch.autocast`` with channels-last weights and activations
         (oneDNN's AMX / AVX-512-BF16 kernels on CPUs that have them, ~3x faster there); the features handed on
-        are float32 again, so the refiner, the heads and the splat stay in float32. Training ignores it.
+        are float32 again, so the refiner, the heads and the splat stay in float32.
         """
-        if dtype not in (torch.float32, torch.bfloat16):
-            raise ValueError(f"encoder inference dtype must be torch.float32 or torch.bfloat16, got {dtype}")
-        self.inference_dtype = dtype
-        self.to(memory_format=torch.channels_last if dtype == torch.bfloat16 else torch.contiguous_format)
+        self.inference_dtype = self._check_dtype(dtype)
+        self._set_layout()
         return self
+
+    def set_training_dtype(self, dtype: torch.dtype) -> ImageEncoder:
+        """The same for train mode (mixed precision: float32 weights and gradients, bf16 convolutions)."""
+        self.training_dtype = self._check_dtype(dtype)
+        self._set_layout()
+        return self
+
+    @staticmethod
+    def _check_dtype(dtype: torch.dtype) -> torch.dtype:
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"encoder compute dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        return dtype
+
+    def _set_layout(self) -> None:
+        low = torch.bfloat16 in (self.inference_dtype, self.training_dtype)
+        self.to(memory_format=torch.channels_last if low else torch.contiguous_format)
 
     def forward(self, images: Tensor) -> FrameFeatures:
         """images: [B, N, 3, H, W] RGB in [0, 1] -> `FrameFeatures` with levels [B, N, C, H/s, W/s]."""
@@ -286,8 +301,9 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"images must be [B, N, 3, H, W] RGB in [0, 1], got shape {tuple(images.shape)}")
         b, n, _, h, w = images.shape
         x = (images.reshape(b * n, 3, h, w) - self.mean) / self.std
-        if self.inference_dtype != torch.float32 and not self.training:
-            with torch.autocast(device_type=x.device.type, dtype=self.inference_dtype):
+        dtype = self.training_dtype if self.training else self.inference_dtype
+        if dtype != torch.float32:
+            with torch.autocast(device_type=x.device.type, dtype=dtype):
                 pyramid = self.fpn(self.resnet(x.contiguous(memory_format=torch.channels_last)))
             pyramid = tuple(p.float().contiguous() for p in pyramid)
         else:

@@ -83,6 +83,9 @@ class RunOptions:
             only, as a streaming model sees them (cached features); about halves a CPU step.
         ddp: force a process group (and DDP) even for WORLD_SIZE = 1.
         progress: show a tqdm bar (rank 0 only).
+        encoder_precision: "float32" (default) or "bfloat16": mixed precision for the image encoder only
+            (ResNet + FPN under autocast, float32 weights, gradients and features; see
+            ``ImageEncoder.set_training_dtype``) — a faster CPU step where the CPU has AMX.
     """
 
     data: str
@@ -101,6 +104,7 @@ class RunOptions:
     history_grad: bool = True
     ddp: bool = False
     progress: bool = True
+    encoder_precision: str = "float32"
 
 
 @dataclass
@@ -327,6 +331,10 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
         dataset = build_dataset(options, model_cfg)
 
     model = GEM(model_cfg).to(device)
+    if options.encoder_precision != "float32":
+        from gem_core.backbone import encoder_inference_dtype
+
+        model.encoder.set_training_dtype(encoder_inference_dtype(options.encoder_precision, device))
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
 
     sampler = None
@@ -477,6 +485,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
     p.add_argument("--no-history-grad", action="store_true",
                    help="train the backbone through the newest frame only (older frames encoded without gradient)")
+    p.add_argument("--encoder-precision", choices=("float32", "bfloat16"), default="float32",
+                   help="image encoder compute dtype in training: bfloat16 = mixed precision for the ResNet + "
+                        "FPN only (faster on CPUs with AMX); default %(default)s")
     p.add_argument("--seed", type=int, help="TrainConfig.seed")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--out", default="runs/gem", help="output folder")
@@ -531,6 +542,7 @@ def main(argv: list[str] | None = None) -> int:
         init_from=args.init_from,
         workers=args.workers,
         checkpoint_every=args.checkpoint_every, history_grad=not args.no_history_grad, ddp=args.ddp,
+        encoder_precision=args.encoder_precision,
         progress=not args.no_progress,
     )
     dataset = None

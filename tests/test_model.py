@@ -178,8 +178,9 @@ def test_encoder_precision_settings() -> None:
                                                       else torch.float32)
     with pytest.raises(ValueError, match="one of"):
         encoder_inference_dtype("float16", "cpu")
-    with pytest.raises(ValueError, match="torch.float32 or torch.bfloat16"):
-        GEM(FAST).encoder.set_inference_dtype(torch.float16)
+    for setter in (GEM(FAST).encoder.set_inference_dtype, GEM(FAST).encoder.set_training_dtype):
+        with pytest.raises(ValueError, match="torch.float32 or torch.bfloat16"):
+            setter(torch.float16)
 
 
 @pytest.mark.skipif(not (_cpu_has("_is_avx512_bf16_supported") or _cpu_has("_is_amx_tile_supported")),
@@ -202,13 +203,19 @@ def test_bfloat16_encoder_features_stay_close_and_float32() -> None:
         again = model.encode(inp.images[:, -1])
     for a, b in zip(ref.levels, again.levels):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
-    # Training ignores the setting (float32 autograd path, gradients reach the backbone).
+    # Train mode has its own setting: float32 by default (bit for bit the plain path), bf16 mixed precision
+    # on request (float32 features out, gradients reach the float32 weights).
     model.encoder.set_inference_dtype(torch.bfloat16)
     model.train()
-    feats = model.encode(inp.images[:, -1])
-    assert all(lv.dtype == torch.float32 for lv in feats.levels)
-    sum(lv.sum() for lv in feats.levels).backward()
-    assert model.encoder.resnet.conv1.weight.grad is not None
+    plain = model.encode(inp.images[:, -1])
+    model.encoder.set_training_dtype(torch.bfloat16)
+    mixed = model.encode(inp.images[:, -1])
+    for a, b in zip(plain.levels, mixed.levels):
+        assert a.dtype == b.dtype == torch.float32
+        assert 0 < ((b - a).norm() / a.norm()).item() < 0.05
+    sum(lv.sum() for lv in mixed.levels).backward()
+    grad = model.encoder.resnet.conv1.weight.grad
+    assert grad is not None and grad.dtype == torch.float32 and torch.isfinite(grad).all()
 
 
 def test_gradients_reach_backbone_refiner_and_heads_and_plan_is_detached() -> None:
