@@ -9,7 +9,10 @@ odometry, stamps 0.5 s apart, looping back in time every ``--loop`` seconds like
   (``last_latency_ms``: from the frame being complete in the node to its last cloud published), which
   leaves out DDS delivery and this process's deserialisation of the clouds;
 - service latency of ``~/query_occupancy`` at a random t in (0, 3] s;
-- the node's VmRSS, first (after warm-up) and last sample, and the growth in percent.
+- the node's VmRSS, sampled every keyframe after a warm-up: growth in percent = median of the last minute
+  over the median of the first minute (the resident set breathes by a few percent with each keyframe's
+  transient clouds and tensors, so single first/last samples are mostly noise; they, the minimum and the
+  maximum are reported too).
 
 Usage: ``python -m bench.node [--duration 600] [--preset SMALL] [--json]``; --json prints one object per
 line (one per report interval, then a summary with "final": true).
@@ -129,7 +132,11 @@ def main(argv: list[str] | None = None) -> int:
                         "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1),
                         "rss_mib": round((rss[-1][1] if rss else 0) / 1024, 1)})
             time.sleep(max(0.0, tick - time.monotonic()))
-        growth = 100.0 * (rss[-1][1] - rss[0][1]) / rss[0][1] if len(rss) >= 2 else float("nan")
+        window = min(60.0, (rss[-1][0] - rss[0][0]) / 4) if len(rss) >= 2 else 0.0
+        first = [r for t, r in rss if t <= rss[0][0] + window]
+        last = [r for t, r in rss if t >= rss[-1][0] - window]
+        growth = (100.0 * (statistics.median(last) - statistics.median(first)) / statistics.median(first)
+                  if len(rss) >= 2 else float("nan"))
         report({"final": True, "preset": args.preset, "duration_s": args.duration, "keyframes_sent": k,
                 "forecasts_measured": len(e2e),
                 "e2e_ms_mean": round(statistics.fmean(e2e) * 1e3, 1) if e2e else None,
@@ -141,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
                 "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1), "service_ms_p95": round(_pct(service, 0.95) * 1e3, 1),
                 "rss_first_mib": round(rss[0][1] / 1024, 1) if rss else None,
                 "rss_last_mib": round(rss[-1][1] / 1024, 1) if rss else None,
+                "rss_min_mib": round(min(r for _, r in rss) / 1024, 1) if rss else None,
+                "rss_max_mib": round(max(r for _, r in rss) / 1024, 1) if rss else None,
+                "rss_first_minute_median_mib": round(statistics.median(first) / 1024, 1) if rss else None,
+                "rss_last_minute_median_mib": round(statistics.median(last) / 1024, 1) if rss else None,
+                "rss_samples": len(rss),
                 "rss_growth_pct": round(growth, 2)})
     return 0
 
