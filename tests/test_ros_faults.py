@@ -9,6 +9,7 @@ import time
 import numpy as np
 from nav_msgs.msg import Path
 
+from gem_core.backbone import encoder_inference_dtype
 from gem_ros.harness import (TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id)
 
@@ -51,6 +52,9 @@ def test_faults_are_counted_and_the_node_survives():
         # lazy_publishing (default): nobody subscribes to the clouds, ~/gaussians or the markers -> only the plan.
         diag = _wait_diag(probe, lambda d: d.get("last_outputs", "") != "")
         assert diag["last_outputs"] == "plan", diag
+        # encoder_precision: auto (default) -> bfloat16 exactly where this CPU has AMX, reported as such.
+        expected = str(encoder_inference_dtype("auto", "cpu")).removeprefix("torch.")
+        assert diag["encoder_dtype"] == expected, diag
 
         # Undecodable JPEG, unknown format, wrong size: each on one camera of one keyframe.
         probe.publish_frame(rig, stamp, images={0: rig.image_msg(0, stamp, data=b"\xff\xd8 not a jpeg")})
