@@ -5,11 +5,18 @@ N images, then refine + heads with the cached features of the other T - 1 histor
 slice the world at one t and splat it sparsely (``gem_core.splat.splat_sparse``). SMALL runs on the CPU;
 PAPER also runs when CUDA is present.
 
+Also: the node's per-keyframe splat (six horizons 0.5 ... 3 s, one sparse call each), and every row once per
+encoder precision (float32, and bfloat16 where ``encoder_precision: auto`` picks it, i.e. CPUs with AMX).
+``--checkpoint`` times a trained model (e.g. the shipped ``models/gem_small_synth.pt``, whose 2 m Gaussians
+make the splat far dearer than a random initialisation's) instead of a random one.
+
 Usage::
 
-    .venv/bin/python bench/model.py [--preset SMALL] [--device cpu] [--repeats 10] [--json]
+    .venv/bin/python bench/model.py [--preset SMALL] [--checkpoint models/gem_small_synth.pt] [--device cpu]
+        [--repeats 10] [--encoder-precision float32 --encoder-precision bfloat16] [--json]
 
-``--json`` prints one JSON object per line with keys name, preset, device, median_ms, peak_mb, params.
+``--json`` prints one JSON object per line with keys name, preset, device, encoder_dtype, median_ms, peak_mb,
+params.
 """
 
 from __future__ import annotations
@@ -54,13 +61,21 @@ def _median_ms(fn, device: torch.device, repeats: int, warmup: int = 2) -> float
     return statistics.median(times)
 
 
-def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int) -> list[dict]:
-    """Rows {name, preset, device, median_ms, peak_mb, params} for one preset on one device."""
+def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int,
+                 encoder_dtype: torch.dtype = torch.float32, checkpoint: str | None = None) -> list[dict]:
+    """Rows {name, preset, device, encoder_dtype, median_ms, peak_mb, params} for one preset on one device."""
     torch.manual_seed(0)
-    model = GEM(cfg).to(device).eval()
+    if checkpoint:
+        from gem_core.checkpoint import load_model
+
+        model, _ = load_model(checkpoint, expected_cfg=cfg, device=device)
+    else:
+        model = GEM(cfg).to(device)
+    model.eval().encoder.set_inference_dtype(encoder_dtype)
     params = model.num_parameters()
     inp = GEMInput.example(cfg).to(device)
     rows = []
+    dtype_name = str(encoder_dtype).removeprefix("torch.")
     with torch.inference_mode():
         cache = list(model(inp).frame_features)
         if device.type == "cuda":
@@ -86,6 +101,16 @@ def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int
                          "median_ms": _median_ms(lambda: splat_sparse(world.slice_at(1.0), cfg.grid), device,
                                                  repeats),
                          "peak_mb": _peak_mb(device), "params": params})
+
+            def six_horizons() -> None:
+                for t in (0.5, 1.0, 1.5, 2.0, 2.5, 3.0):
+                    splat_sparse(world.slice_at(t), cfg.grid)
+
+            rows.append({"name": "splat_6_horizons", "preset": name, "device": str(device),
+                         "median_ms": _median_ms(six_horizons, device, repeats),
+                         "peak_mb": _peak_mb(device), "params": params})
+    for row in rows:
+        row["encoder_dtype"] = dtype_name
     return rows
 
 
@@ -96,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present for PAPER)")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--checkpoint", default=None, help="a trained model of the (single) preset")
+    parser.add_argument("--encoder-precision", choices=("auto", "float32", "bfloat16"), action="append",
+                        help="encoder precision(s) (default: float32, plus what 'auto' picks if different)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
     if args.threads:
@@ -108,13 +136,24 @@ def main(argv: list[str] | None = None) -> int:
         runs = [("SMALL", torch.device(args.device or "cpu"))]
         if torch.cuda.is_available():
             runs.append(("PAPER", torch.device("cuda")))
+    if args.checkpoint and len(runs) != 1:
+        parser.error("--checkpoint needs exactly one preset")
+    from gem_core.backbone import encoder_inference_dtype
+
     for name, device in runs:
-        for row in bench_preset(name, PRESETS[name], device, args.repeats):
-            if args.json:
-                print(json.dumps(row), flush=True)
-            else:
-                print(f"{row['preset']:>16} {row['device']:>6} {row['name']:>13}: {row['median_ms']:9.1f} ms  "
-                      f"peak {row['peak_mb']:8.0f} MiB  params {row['params']:,}", flush=True)
+        dtypes: list[torch.dtype] = []
+        for precision in args.encoder_precision or ["float32", "auto"]:
+            dtype = encoder_inference_dtype(precision, device)
+            if dtype not in dtypes:
+                dtypes.append(dtype)
+        for dtype in dtypes:
+            for row in bench_preset(name, PRESETS[name], device, args.repeats, dtype, args.checkpoint):
+                if args.json:
+                    print(json.dumps(row), flush=True)
+                else:
+                    print(f"{row['preset']:>16} {row['device']:>6} {row['encoder_dtype']:>8} {row['name']:>16}: "
+                          f"{row['median_ms']:9.1f} ms  peak {row['peak_mb']:8.0f} MiB  params {row['params']:,}",
+                          flush=True)
     return 0
 
 
