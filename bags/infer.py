@@ -40,6 +40,7 @@ from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_P
                          ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
                          occupancy_topic, raw_image_topic)
 from bags.typestore import bag_typestore
+from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
 from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
@@ -413,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="forecast times to publish, s")
     p.add_argument("--min-probability", type=float, default=0.5, help="occupancy threshold of the clouds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--encoder-precision", choices=("auto", "float32", "bfloat16"), default="float32",
+    p.add_argument("--encoder-precision", choices=ENCODER_PRECISIONS, default="float32",
                    help="image encoder dtype (default %(default)s: exact; 'auto' = bfloat16 on CPUs with AMX, "
                         "as the live node does)")
     p.add_argument("--max-inferences", type=int, default=0, help="stop after N forecasts (0 = all)")
@@ -444,8 +445,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                           stacklevel=1)
             torch.manual_seed(0)
             model = GEM(cfg).to(args.device).eval()
-        from gem_core.backbone import encoder_inference_dtype
-
         model.encoder.set_inference_dtype(encoder_inference_dtype(args.encoder_precision, args.device))
         opts = InferOptions(tuple(args.horizons), args.min_probability, args.device, args.max_inferences,
                             not args.quiet)

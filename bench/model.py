@@ -33,6 +33,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype  # noqa: E402
 from gem_core.config import PRESETS, ModelConfig  # noqa: E402
 from gem_core.model import GEM, GEMInput  # noqa: E402
 
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--checkpoint", default=None, help="a trained model of the (single) preset")
-    parser.add_argument("--encoder-precision", choices=("auto", "float32", "bfloat16"), action="append",
+    parser.add_argument("--encoder-precision", choices=ENCODER_PRECISIONS, action="append",
                         help="encoder precision(s) (default: float32, plus what 'auto' picks if different)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
@@ -138,8 +139,6 @@ def main(argv: list[str] | None = None) -> int:
             runs.append(("PAPER", torch.device("cuda")))
     if args.checkpoint and len(runs) != 1:
         parser.error("--checkpoint needs exactly one preset")
-    from gem_core.backbone import encoder_inference_dtype
-
     for name, device in runs:
         dtypes: list[torch.dtype] = []
         for precision in args.encoder_precision or ["float32", "auto"]:
