@@ -1,7 +1,8 @@
 """Benchmark of the live gem_node: end-to-end latency, query-service latency and memory over a looped replay.
 
 Starts ``python -m gem_ros.node`` on a private graph, loops synthetic keyframes (six JPEG cameras +
-odometry, stamps 0.5 s apart, looping back in time every ``--loop`` seconds like a looped bag) for
+odometry, stamps 0.5 s apart, looping back in time every ``--loop`` seconds like a looped bag; the JPEGs are
+encoded once up front, as a bag holds them, and sent ``--camera-gap`` apart, as a rig's cameras fire) for
 ``--duration`` seconds, and measures:
 
 - end-to-end latency: wall time from publishing the newest camera message of a keyframe to receiving
@@ -50,13 +51,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--source", type=int, nargs=2, default=(450, 800), metavar=("H", "W"), help="camera image size")
     ap.add_argument("--rate", type=float, default=2.0, help="keyframes per second of wall time")
     ap.add_argument("--loop", type=float, default=20.0, help="s of stamps before looping back (bag length)")
+    ap.add_argument("--camera-gap", type=float, default=0.008,
+                    help="s of wall time between the six cameras' images of a frame (their stamps are equal)")
     ap.add_argument("--splat-backend", default="auto")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                    help="extra gem_node parameter (repeatable), e.g. --param num_threads:=1")
     ap.add_argument("--interval", type=float, default=30.0, help="s between reports")
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
     args = ap.parse_args(argv)
 
     ros_args = ["-p", f"preset:={args.preset}", "-p", f"splat_backend:={args.splat_backend}",
                 "-p", f"model_num_gaussians:={args.num_gaussians}", "-p", f"model_image_size:=[{args.image[0]}, {args.image[1]}]"]
+    for extra in args.param:
+        ros_args += ["-p", extra]
     domain = private_domain_id()
     horizons = [f"/gem_node/occupancy/t{ms:04d}ms" for ms in (500, 1000, 1500, 2000, 2500, 3000)]
     rig = SyntheticCameras(width=args.source[1], height=args.source[0])
@@ -78,14 +85,18 @@ def main(argv: list[str] | None = None) -> int:
         start = time.monotonic()
         next_report = start + args.interval
         loop_frames = max(1, int(args.loop * 2))
+        # The looped frames' JPEGs, encoded once: a bag replay sends stored bytes, it does not encode, so the
+        # encoding (~50 ms of CPU per frame of six 450x800 images) must not compete with the node here.
+        stamps = [1_000 * NS + i * NS // 2 for i in range(loop_frames)]
+        encoded = {s: {cam: rig.image_msg(cam, s) for cam in range(len(rig.cameras))} for s in stamps}
         k = 0
         seen: set[int] = set()
         arrivals: dict[int, dict[str, float]] = {}   # observation stamp -> {horizon topic: arrival time}
         node_latency: dict[str, float] = {}          # inference count -> the node's own latency (diagnostics)
         stage_ms: dict[str, dict[str, float]] = {}   # stage -> inference count -> ms (diagnostics)
         while time.monotonic() - start < args.duration:
-            stamp = 1_000 * NS + (k % loop_frames) * NS // 2
-            probe.publish_frame(rig, stamp)
+            stamp = stamps[k % loop_frames]
+            probe.publish_frame(rig, stamp, images=encoded[stamp], gap_s=args.camera_gap)
             sent[stamp] = time.monotonic()
             seen.discard(stamp)          # a looped stamp is a new observation
             arrivals.pop(stamp, None)

@@ -216,26 +216,49 @@ def _pair_chunks(means: Tensor, prec: Tensor, radius: Tensor, grid: GridConfig, 
         g_start = g_end
 
 
+def _alpha_cut2(opac: Tensor, cut2: float, min_alpha: float) -> Tensor:
+    """Per-Gaussian squared cut-off: min(cutoff², 2 ln(o / min_alpha)), where o·exp(−d²/2) ≥ min_alpha
+    (−inf for o ≤ min_alpha: the Gaussian adds nothing). The C++ kernel's rule, same order of operations."""
+    o = opac.double()
+    c2 = torch.where(o > min_alpha, 2.0 * torch.log(o / min_alpha), torch.full_like(o, -math.inf))
+    return c2.clamp(max=cut2)
+
+
+def _torch_local_forward(means, prec, opac, cls, radius, grid: GridConfig, cutoff: float,
+                         min_alpha: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+    """The torch path's forward: (out [N·V, 18], log-transmittance [N·V] f64, mass [N·V] f64).
+
+    min_alpha > 0 (inference only) drops the lane values a = o·g below it, by each Gaussian's own cut-off.
+    """
+    n = means.shape[0]
+    V = math.prod(grid.shape)
+    cut2 = float(cutoff) ** 2
+    flat_opac, flat_cls = opac.reshape(-1), cls.reshape(-1, cls.shape[-1])
+    csum = flat_cls.sum(-1)
+    own_cut2 = _alpha_cut2(flat_opac, cut2, min_alpha) if min_alpha > 0 else None
+    log_t = torch.zeros(n * V, dtype=torch.float64, device=means.device)   # Σ log(1 − a)
+    mass = torch.zeros(n * V, dtype=torch.float64, device=means.device)    # M = Σ a Σ_c c
+    mix = torch.zeros(n * V, NUM_SEMANTIC, dtype=means.dtype, device=means.device)
+    for gauss, voxel, _, d2 in _pair_chunks(means, prec, radius, grid, cut2, _MAX_PAIRS):
+        if own_cut2 is not None:
+            keep = d2.double() <= own_cut2[gauss]
+            gauss, voxel, d2 = gauss[keep], voxel[keep], d2[keep]
+        a = (flat_opac[gauss] * torch.exp(-0.5 * d2)).clamp(max=1 - OPACITY_EPS)
+        log_t.index_add_(0, voxel, torch.log1p(-a.double()))
+        mass.index_add_(0, voxel, (a * csum[gauss]).double())
+        mix.index_add_(0, voxel, a[:, None] * flat_cls[gauss])
+    trans = torch.exp(log_t)
+    occ = -torch.expm1(log_t)
+    scale = torch.where(mass > 0, occ / mass.clamp_min(1e-300), torch.zeros_like(mass))
+    out = torch.cat([mix * scale[:, None].to(mix.dtype), trans[:, None].to(mix.dtype)], dim=-1)
+    return out, log_t, mass
+
+
 class _TorchLocalSplat(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, prec, opac, cls, radius, grid: GridConfig, cutoff: float):  # type: ignore[override]
         n = means.shape[0]
-        V = math.prod(grid.shape)
-        cut2 = float(cutoff) ** 2
-        flat_opac, flat_cls = opac.reshape(-1), cls.reshape(-1, cls.shape[-1])
-        csum = flat_cls.sum(-1)
-        log_t = torch.zeros(n * V, dtype=torch.float64, device=means.device)   # Σ log(1 − a)
-        mass = torch.zeros(n * V, dtype=torch.float64, device=means.device)    # M = Σ a Σ_c c
-        mix = torch.zeros(n * V, NUM_SEMANTIC, dtype=means.dtype, device=means.device)
-        for gauss, voxel, _, d2 in _pair_chunks(means, prec, radius, grid, cut2, _MAX_PAIRS):
-            a = (flat_opac[gauss] * torch.exp(-0.5 * d2)).clamp(max=1 - OPACITY_EPS)
-            log_t.index_add_(0, voxel, torch.log1p(-a.double()))
-            mass.index_add_(0, voxel, (a * csum[gauss]).double())
-            mix.index_add_(0, voxel, a[:, None] * flat_cls[gauss])
-        trans = torch.exp(log_t)
-        occ = -torch.expm1(log_t)
-        scale = torch.where(mass > 0, occ / mass.clamp_min(1e-300), torch.zeros_like(mass))
-        out = torch.cat([mix * scale[:, None].to(mix.dtype), trans[:, None].to(mix.dtype)], dim=-1)
+        out, log_t, mass = _torch_local_forward(means, prec, opac, cls, radius, grid, cutoff)
         ctx.save_for_backward(out, log_t, mass, means, prec, opac, cls, radius)
         ctx.grid, ctx.cutoff = grid, cutoff
         return out.reshape(n, *grid.shape, NUM_CLASSES)
@@ -396,7 +419,7 @@ def _axis_centres(grid: GridConfig, device: torch.device, dtype: torch.dtype) ->
 
 
 def _splat_sparse_cpp(sliced: SlicedGaussians, grid: GridConfig, min_probability: float, allowed: Tensor | None,
-                      cutoff: float) -> SparseOccupancy:
+                      cutoff: float, min_alpha: float) -> SparseOccupancy:
     """Inference-only sparse splat by the C++ kernel's two-pass ``sparse_forward`` (no dense grid)."""
     dtype, device = sliced.means.dtype, sliced.means.device
     if sliced.num_gaussians == 0:
@@ -414,13 +437,13 @@ def _splat_sparse_cpp(sliced: SlicedGaussians, grid: GridConfig, min_probability
         _symmetric_inverse_6(sliced.covariances).contiguous(),
         sliced.opacity.reshape(b * t, q).contiguous(), sliced.class_probs.contiguous(), list(grid.origin),
         float(grid.voxel_size), list(grid.shape), float(cutoff), OPACITY_EPS, float(min_probability),
-        INFERENCE_MIN_OPACITY, t, mask, *_axis_centres(grid, device, dtype))
+        INFERENCE_MIN_OPACITY, float(min_alpha), t, mask, *_axis_centres(grid, device, dtype))
     return SparseOccupancy(indices=indices, labels=labels, probability=occupancy, centres=centres)
 
 
 def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_probability: float = 0.5,
                  classes: Sequence[int] | None = None, cutoff: float = 3.0,
-                 backend: Backend = "auto") -> SparseOccupancy:
+                 backend: Backend = "auto", min_alpha: float = 0.0) -> SparseOccupancy:
     """Occupied voxels only: those with occupancy ≥ ``min_probability`` (and a label in ``classes`` if given).
 
     Without gradients (grad mode off or no input requiring one) and with the C++ backend, this runs the
@@ -432,6 +455,12 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
         min_probability: occupancy threshold in [0, 1] (0 keeps every voxel with occupancy > 0).
         classes: keep only voxels whose argmax label (0..16) is one of these; None keeps all.
         cutoff, backend: as for :func:`splat_to_voxels`.
+        min_alpha: inference-time approximation, 0 (default) = exact. Each Gaussian's contribution
+            a = o·w(t)·g(x) to a voxel is left out where it is below ``min_alpha``: its cut-off shrinks to
+            d² ≤ 2 ln(o·w(t) / min_alpha) (a faint Gaussian touches fewer voxels; one with o·w(t) ≤
+            min_alpha none). 1/255 is the 3D Gaussian Splatting rasteriser's rule; it changes a voxel's
+            occupancy by at most the sum of the left-out contributions. Not differentiable: a ValueError
+            when an input needs a gradient.
 
     Returns:
         SparseOccupancy with indices [N, 5] (b, t, i, j, k) in row-major order, labels [N], probability [N],
@@ -439,12 +468,17 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
     """
     if not 0 <= min_probability <= 1:
         raise ValueError(f"min_probability must be in [0, 1], got {min_probability}")
+    if not 0 <= min_alpha < 1:
+        raise ValueError(f"min_alpha must be in [0, 1), got {min_alpha}")
     allowed = _allowed_classes(classes, sliced.means.device)
     if _use_cpp(sliced, backend) and not _needs_grad(sliced):
         if not cutoff > 0:
             raise ValueError(f"splat cutoff must be positive (in standard deviations), got {cutoff}")
-        return _splat_sparse_cpp(sliced, grid, min_probability, allowed, cutoff)
-    probs = splat_to_voxels(sliced, grid, cutoff=cutoff, backend=backend)
+        return _splat_sparse_cpp(sliced, grid, min_probability, allowed, cutoff, min_alpha)
+    if min_alpha > 0:
+        probs = _splat_faint_dropped(sliced, grid, cutoff, backend, min_alpha)
+    else:
+        probs = splat_to_voxels(sliced, grid, cutoff=cutoff, backend=backend)
     occupancy = 1 - probs[..., FREE]
     keep = occupancy >= min_probability
     if min_probability == 0:
@@ -455,3 +489,18 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
     indices = keep.nonzero()
     centres = voxel_centres(grid, probs.device, probs.dtype)[indices[:, 2], indices[:, 3], indices[:, 4]]
     return SparseOccupancy(indices=indices, labels=labels_dense[keep], probability=occupancy[keep], centres=centres)
+
+
+def _splat_faint_dropped(sliced: SlicedGaussians, grid: GridConfig, cutoff: float, backend: Backend,
+                         min_alpha: float) -> Tensor:
+    """Dense probabilities with contributions below ``min_alpha`` left out (torch path; splat_sparse's fallback)."""
+    if _needs_grad(sliced):
+        raise ValueError("min_alpha > 0 is an inference-only approximation: no input may require a gradient")
+    if backend == "reference":
+        raise ValueError("the reference backend has no cut-off, so no min_alpha")
+    _check_inputs(sliced, cutoff)
+    shape = (sliced.batch_size, sliced.num_times, *grid.shape, NUM_CLASSES)
+    if sliced.num_gaussians == 0:
+        return _all_free(sliced, grid)
+    out, _, _ = _torch_local_forward(*_kernel_inputs(sliced, cutoff), grid, cutoff, min_alpha)
+    return out.reshape(shape)

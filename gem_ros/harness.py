@@ -242,13 +242,20 @@ class GraphProbe:
             pub.publish(rig.info_msg(cam, stamp_ns))
 
     def publish_frame(self, rig: SyntheticCameras, stamp_ns: int, skip: tuple[int, ...] = (),
-                      images: dict[int, CompressedImage] | None = None, odom: bool = True) -> None:
-        """Publish one synchronised frame: CameraInfo + image for each camera (not in ``skip``) and odometry."""
+                      images: dict[int, CompressedImage] | None = None, odom: bool = True,
+                      gap_s: float = 0.0) -> None:
+        """Publish one synchronised frame: CameraInfo + image for each camera (not in ``skip``) and odometry.
+
+        gap_s: wall time between two cameras' images (a real rig's cameras fire one after another; six large
+        best-effort images sent back to back can overrun Fast DDS's shared-memory segment and be lost).
+        """
         if odom:
             self.odom_pub.publish(rig.odom_msg(stamp_ns))
         for cam in range(len(self.image_pubs)):
             if cam in skip:
                 continue
+            if gap_s > 0 and cam:
+                time.sleep(gap_s)
             self.info_pubs[cam].publish(rig.info_msg(cam, stamp_ns))
             msg = (images or {}).get(cam) or rig.image_msg(cam, stamp_ns)
             self.image_pubs[cam].publish(msg)

@@ -202,11 +202,15 @@ class ForecastRunner:
 
     @torch.inference_mode()
     def occupancy(self, forecast: Forecast, times_s: list[float], min_probability: float,
-                  classes: list[int] | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Occupied voxels at each query time: per time (centres [P, 3] m, labels [P], probability [P])."""
+                  classes: list[int] | None = None, min_alpha: float = 0.0
+                  ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Occupied voxels at each query time: per time (centres [P, 3] m, labels [P], probability [P]).
+
+        min_alpha: gem_core.splat.splat_sparse's approximation (0 = exact).
+        """
         sliced = forecast.world.slice_at(torch.tensor([times_s], dtype=torch.float32, device=self.device))
         occ = splat_sparse(sliced, self.grid, min_probability=min_probability, classes=classes,
-                           backend=self.splat_backend)
+                           backend=self.splat_backend, min_alpha=min_alpha)
         t_index = occ.indices[:, 1].cpu().numpy()
         centres, labels, prob = occ.centres.cpu().numpy(), occ.labels.cpu().numpy(), occ.probability.cpu().numpy()
         # The voxels come ordered by time index: cut them into per-time views, no masks over all of them.
@@ -365,6 +369,8 @@ class GemNode(Node):
             except ValueError as exc:
                 self.get_logger().warning(f"/tf_static {tr.child_frame_id}: {exc}", throttle_duration_sec=2.0)
 
+    # The input callbacks share one mutually exclusive callback group: they run one at a time, in order, so
+    # the frames they keep need no lock between taking them from ``pending`` and adding them to the history.
     def _on_image(self, cam: int, msg) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
         with self.lock:
@@ -375,10 +381,13 @@ class GemNode(Node):
             except InputRejected as exc:
                 self._reject(exc, cam)
                 return
-            if frame is not None:
-                self.frame_ready_wall[frame.stamp_ns] = time.monotonic()
-                self.pending.append(frame)
-                self._resolve_pending()
+            if frame is None:
+                return
+            self.frame_ready_wall[frame.stamp_ns] = time.monotonic()
+            self.pending.append(frame)
+            posed = self._resolve_pending()
+        for f in posed:
+            self._keep(f)
 
     def _on_odom(self, msg: Odometry) -> None:
         stamp_ns = conv.stamp_to_ns(msg.header.stamp)
@@ -394,10 +403,14 @@ class GemNode(Node):
             except InputRejected as exc:
                 self._reject(exc)
                 return
-            self._resolve_pending()
+            posed = self._resolve_pending()
+        for f in posed:
+            self._keep(f)
 
-    def _resolve_pending(self) -> None:
-        """Give waiting frames their nearest odometry pose once it is decided. Lock held."""
+    def _resolve_pending(self) -> list[SyncedFrame]:
+        """Give waiting frames their nearest odometry pose once it is decided; returns them, oldest first, for
+        :meth:`_keep`. Lock held."""
+        posed: list[SyncedFrame] = []
         newest = self.poses.newest_ns
         while self.pending:
             frame = self.pending[0]
@@ -412,29 +425,36 @@ class GemNode(Node):
                                            f"{frame.stamp_ns / NS:.3f} s"))
                 continue
             frame.pose = pose
-            self._keep(frame)
+            posed.append(frame)
+        return posed
 
     def _keep(self, frame: SyncedFrame) -> None:
-        """Store a posed frame in the history; trigger inference on keyframes. Lock held."""
-        if self.p.inference_trigger == "keyframe":
+        """Store a posed frame in the history; trigger inference on keyframes. Input callbacks only, lock NOT
+        held: a keyframe's JPEGs are decoded outside the lock (tens of ms that must not hold up the inference
+        worker or a query)."""
+        keyframes = self.p.inference_trigger == "keyframe"
+        if keyframes:
             spacing_ns = NS / self.p.keyframe_rate - self.p.sync_tolerance * NS
-            if self.last_kept_ns is not None and frame.stamp_ns - self.last_kept_ns < spacing_ns:
-                self.frame_ready_wall.pop(frame.stamp_ns, None)
-                return
+            with self.lock:
+                if self.last_kept_ns is not None and frame.stamp_ns - self.last_kept_ns < spacing_ns:
+                    self.frame_ready_wall.pop(frame.stamp_ns, None)
+                    return
             try:  # keyframes are decoded at once (2 Hz), so bad images are counted even during warm-up
                 self.runner.decode(frame, self.infos, self.p.image_transport == "raw")
             except InputRejected as exc:
-                self._reject(exc, self._camera_of(exc))
-                self.frame_ready_wall.pop(frame.stamp_ns, None)
+                with self.lock:
+                    self._reject(exc, self._camera_of(exc))
+                    self.frame_ready_wall.pop(frame.stamp_ns, None)
                 return
-        try:
-            self.history.add(frame)
-        except InputRejected as exc:
-            self._reject(exc)
-            return
-        self.last_kept_ns = frame.stamp_ns
-        if self.p.inference_trigger == "keyframe":
-            self._trigger_locked()
+        with self.lock:
+            try:
+                self.history.add(frame)
+            except InputRejected as exc:
+                self._reject(exc)
+                return
+            self.last_kept_ns = frame.stamp_ns
+            if keyframes:
+                self._trigger_locked()
 
     # --- inference -----------------------------------------------------------------------------------
     def _trigger(self) -> None:
@@ -512,7 +532,8 @@ class GemNode(Node):
         for h, pub in wanted:  # each cloud goes out as soon as it is ready
             self._yield_to_service()
             t0 = time.monotonic()
-            (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability)
+            (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability,
+                                                                     min_alpha=self.p.splat_min_alpha)
             t1 = time.monotonic()
             pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
             stages["splat"] += t1 - t0
@@ -584,7 +605,8 @@ class GemNode(Node):
         if not 0.0 < min_p <= 1.0:
             response.message = f"min_probability {min_p} must be in (0, 1]"
             return response
-        (centres, labels, prob), = self.runner.occupancy(forecast, [t], min_p, classes or None)
+        (centres, labels, prob), = self.runner.occupancy(forecast, [t], min_p, classes or None,
+                                                         min_alpha=self.p.splat_min_alpha)
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         response.occupancy = conv.occupancy_cloud(header, centres, labels, prob)
         response.planned_pose = conv.pose_stamped(header, *self.runner.plan_pose(forecast, t))
@@ -623,6 +645,7 @@ class GemNode(Node):
                 "last_outputs": ",".join(self.last_outputs),
                 "last_stage_ms": ",".join(f"{k}={v * 1e3:.0f}" for k, v in self.last_stages.items()),
                 "encoder_dtype": str(self.runner.encoder_dtype).removeprefix("torch."),
+                "python_switch_interval_s": f"{sys.getswitchinterval():g}",
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
             }
         for reason in RejectReason:
@@ -665,6 +688,8 @@ def main(args: list[str] | None = None) -> int:
         except (ParameterError, ValueError, FileNotFoundError) as exc:
             print(f"gem_node: error: {exc}", file=sys.stderr, flush=True)
             return 2
+        if node.p.python_switch_interval > 0:
+            sys.setswitchinterval(node.p.python_switch_interval)
         executor = MultiThreadedExecutor(num_threads=3)
         executor.add_node(node)
         try:

@@ -81,6 +81,11 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                            "z_max, voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A "
                            "smaller or coarser grid makes splatting cheaper."),
     "num_threads": (0, "torch.set_num_threads for CPU inference (0 = torch's default)."),
+    "python_switch_interval": (0.0001, "s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The "
+                                       "inference thread gives up and retakes the GIL around each of its ~1,000 "
+                                       "torch calls per keyframe; with the executor's threads busy in Python "
+                                       "each retake can wait up to this long. Set by gem_node's main, not by a "
+                                       "GemNode built in another process."),
     "horizons": ([0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
                  "s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside "
                  "(0, model horizon]."),
@@ -97,6 +102,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "history_tolerance": (0.1, "s: a history frame may be this far from its ideal time newest - k * frame_dt."),
     "min_probability": (0.5, "Occupancy probability threshold of the published clouds and the default of the "
                              "query service."),
+    "splat_min_alpha": (1 / 255, "Splat approximation of the clouds and the query service: a Gaussian's "
+                                 "contribution to a voxel below this is left out (1/255, as 3D Gaussian "
+                                 "Splatting's rasteriser; each voxel's occupancy moves by at most the sum of "
+                                 "what is left out). 0 = exact, as gem-bag-infer and gem-eval."),
     "publish_gaussians": (True, "Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference."),
     "publish_markers": (True, "Publish ~/gaussian_markers (visualization_msgs/MarkerArray)."),
     "max_markers": (500, "Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each)."),
@@ -130,6 +139,7 @@ class NodeParams:
     splat_backend: str
     output_grid: tuple[float, ...]
     num_threads: int
+    python_switch_interval: float
     horizons: tuple[float, ...]
     inference_trigger: str
     keyframe_rate: float
@@ -140,6 +150,7 @@ class NodeParams:
     history_length: float
     history_tolerance: float
     min_probability: float
+    splat_min_alpha: float
     publish_gaussians: bool
     publish_markers: bool
     max_markers: int
@@ -267,6 +278,12 @@ def validate(values: dict[str, object]) -> NodeParams:
     p = float(v["min_probability"])  # type: ignore[arg-type]
     if not 0.0 < p <= 1.0:
         raise ParameterError(f"parameter 'min_probability' must be in (0, 1], got {p}")
+    si = float(v["python_switch_interval"])  # type: ignore[arg-type]
+    if not (math.isfinite(si) and 0.0 <= si <= 0.1):
+        raise ParameterError(f"parameter 'python_switch_interval' must be in [0, 0.1] s, got {v['python_switch_interval']!r}")
+    a = float(v["splat_min_alpha"])  # type: ignore[arg-type]
+    if not 0.0 <= a < 0.5:
+        raise ParameterError(f"parameter 'splat_min_alpha' must be in [0, 0.5), got {a}")
     for key in ("max_markers", "model_num_gaussians", "num_threads"):
         if int(v[key]) < 0:  # type: ignore[call-overload]
             raise ParameterError(f"parameter '{key}' must be >= 0, got {v[key]}")

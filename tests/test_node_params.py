@@ -63,6 +63,10 @@ def test_overrides_map_into_model_config():
     ({"output_grid": [0.0, 1.0]}, "output_grid"),
     ({"splat_backend": "gpu"}, "splat_backend"),
     ({"encoder_precision": "float16"}, "encoder_precision"),
+    ({"splat_min_alpha": -0.1}, "splat_min_alpha"),
+    ({"splat_min_alpha": 0.5}, "splat_min_alpha"),
+    ({"python_switch_interval": 1.0}, "python_switch_interval"),
+    ({"python_switch_interval": float("nan")}, "python_switch_interval"),
 ])
 def test_bad_values_are_refused_with_the_reason(override, reason):
     with pytest.raises(ParameterError, match=reason):

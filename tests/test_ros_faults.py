@@ -55,6 +55,8 @@ def test_faults_are_counted_and_the_node_survives():
         # encoder_precision: auto (default) -> bfloat16 exactly where this CPU has AMX, reported as such.
         expected = str(encoder_inference_dtype("auto", "cpu")).removeprefix("torch.")
         assert diag["encoder_dtype"] == expected, diag
+        # python_switch_interval (default 0.1 ms) is applied by gem_node's main to its process.
+        assert float(diag["python_switch_interval_s"]) == 0.0001, diag
 
         # Undecodable JPEG, unknown format, wrong size: each on one camera of one keyframe.
         probe.publish_frame(rig, stamp, images={0: rig.image_msg(0, stamp, data=b"\xff\xd8 not a jpeg")})

@@ -284,6 +284,89 @@ def test_sparse_inference_edge_cases():
 
 
 @needs_cpp
+@pytest.mark.parametrize("min_alpha", [1 / 255, 0.05])
+def test_min_alpha_kernel_matches_torch_and_bounds_the_change(min_alpha):
+    """min_alpha: the kernel's per-Gaussian cut-off equals the torch path's rule (lane values below it dropped),
+    and no voxel's occupancy moves by more than the sum of what is dropped (≤ Q·min_alpha)."""
+    b, t, q = 2, 3, 30
+    world = make_world(b, q, SMALL_GRID, seed=11, scale_range=(0.2, 1.2))
+    world.opacity[..., :5] = min_alpha * 0.9        # fainter than min_alpha: such Gaussians add nothing
+    sliced = world.slice_at(times_for(b, t))
+    with torch.no_grad():
+        cpp = splat_sparse(sliced, SMALL_GRID, min_probability=0.0, backend="cpp", min_alpha=min_alpha)
+        via_torch = splat_sparse(sliced, SMALL_GRID, min_probability=0.0, backend="torch", min_alpha=min_alpha)
+        exact = splat_to_voxels(sliced, SMALL_GRID, backend="cpp")
+    assert_same_sparse(cpp, (via_torch.indices, via_torch.labels, via_torch.probability, via_torch.centres),
+                       atol=1e-12)
+    exact_occ = 1 - exact[..., FREE]
+    b_, t_, i, j, k = cpp.indices.unbind(-1)
+    change = (exact_occ[b_, t_, i, j, k] - cpp.probability).abs()
+    assert 0 < float(change.max()) <= q * min_alpha
+    dropped = (exact_occ > 0).sum() - len(cpp.indices)       # voxels only faint contributions reached
+    assert dropped > 0
+    assert float(exact_occ[exact_occ > 0].sort().values[:dropped].max()) <= q * min_alpha
+
+
+@needs_cpp
+def test_min_alpha_single_gaussian_keeps_exactly_the_bright_voxels():
+    """One Gaussian: with min_alpha the kept voxels are exactly those where o·g(x) ≥ min_alpha."""
+    world = make_world(1, 1, SMALL_GRID, seed=5, scale_range=(0.6, 1.0))
+    world.means[:] = torch.tensor([0.1, -0.2, 0.3], dtype=F64)
+    world.opacity[:] = 0.8
+    sliced = world.slice_at(world.t_anchor[0, 0].item())
+    centres = voxel_centres(SMALL_GRID, dtype=F64)
+    d = centres - sliced.means[0, 0, 0]
+    d2 = torch.einsum("...i,ij,...j->...", d, torch.linalg.inv(sliced.covariances[0, 0]), d)
+    a = sliced.opacity[0, 0, 0] * torch.exp(-0.5 * d2)
+    for min_alpha in (0.01, 0.2):
+        with torch.no_grad():
+            occ = splat_sparse(sliced, SMALL_GRID, min_probability=0.0, backend="cpp", min_alpha=min_alpha)
+        want = ((a >= min_alpha) & (d2 <= 9.0)).nonzero()
+        assert 0 < len(want) < int((d2 <= 9.0).sum())
+        assert torch.equal(occ.indices[:, 2:], want)
+        assert_close(occ.probability, a[a >= min_alpha], rtol=1e-6, atol=1e-9)
+
+
+@needs_cpp
+def test_kernel_releases_the_gil():
+    """A splat lets other Python threads run meanwhile (gem_node's executor and query service must not stall)."""
+    import threading
+    import time
+
+    grid = GridConfig()  # the full 200 x 200 x 16 Occ3D grid: a splat of tens of ms at least
+    world = make_world(1, 600, grid, seed=3, dtype=torch.float32, scale_range=(1.0, 2.0))
+    sliced = world.slice_at(torch.linspace(0.0, 3.0, 6)[None])
+    done = threading.Event()
+    took: list[float] = []
+
+    def splat() -> None:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            splat_sparse(sliced, grid, backend="cpp")
+        took.append(time.perf_counter() - t0)
+        done.set()
+
+    worker = threading.Thread(target=splat)
+    longest, last = 0.0, time.perf_counter()
+    worker.start()
+    while not done.is_set():          # pure Python: runs only while this thread holds the GIL
+        now = time.perf_counter()
+        longest, last = max(longest, now - last), now
+    worker.join()
+    assert took[0] > 0.04, f"the splat took only {took[0] * 1e3:.0f} ms: too short to tell"
+    assert longest < 0.5 * took[0], f"this thread stalled {longest * 1e3:.0f} ms of a {took[0] * 1e3:.0f} ms splat"
+
+
+def test_min_alpha_is_inference_only_and_checked():
+    world = make_world(1, 6, SMALL_GRID, seed=1)
+    with pytest.raises(ValueError, match="min_alpha"):
+        splat_sparse(world.slice_at(0.5), SMALL_GRID, min_alpha=1.0)
+    world.opacity.requires_grad_(True)
+    with pytest.raises(ValueError, match="inference-only"):
+        splat_sparse(world.slice_at(0.5), SMALL_GRID, min_alpha=0.01, backend="torch")
+
+
+@needs_cpp
 def test_sparse_keeps_gradients_when_needed():
     """With inputs requiring grad (and grad mode on) splat_sparse stays differentiable (the dense path)."""
     world = make_world(1, 10, SMALL_GRID, seed=2)

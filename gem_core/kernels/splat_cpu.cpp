@@ -367,12 +367,13 @@ std::vector<at::Tensor> splat_forward(at::Tensor means, at::Tensor prec, at::Ten
 template <typename scalar_t>
 struct SliceInputs {
   std::vector<scalar_t> prec, radius, cls;
+  std::vector<double> cut2;  // per slice g: the squared Mahalanobis cut-off of that Gaussian (see min_alpha)
 };
 
 template <typename scalar_t>
 SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& cov, const at::Tensor& prec,
                                      const at::Tensor& opac, const at::Tensor& probs, int64_t num_times,
-                                     double cutoff) {
+                                     double cutoff, double min_alpha) {
   const int64_t N = means.size(0), Q = means.size(1), B = cov.size(0), C = probs.size(2) - 1;
   const scalar_t* mu = means.data_ptr<scalar_t>();
   const scalar_t* cv = cov.data_ptr<scalar_t>();
@@ -406,10 +407,22 @@ SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& 
   }
   in.prec.resize(N * Q * 6);
   in.radius.resize(N * Q * 3);
+  in.cut2.assign(N * Q, cutoff * cutoff);
   for (int64_t g_ = 0; g_ < N * Q; ++g_) {
     const int64_t bq = (g_ / Q / num_times) * Q + g_ % Q;
     for (int u = 0; u < 6; ++u) in.prec[6 * g_ + u] = prec_b[6 * bq + u];
-    for (int u = 0; u < 3; ++u) in.radius[3 * g_ + u] = static_cast<scalar_t>(radius_b[3 * bq + u]);
+    // min_alpha > 0: a = o·exp(-d²/2) >= min_alpha  <=>  d² <= 2 ln(o / min_alpha); the Gaussian's cut-off
+    // and box shrink to that (faint Gaussians touch fewer voxels; o <= min_alpha: none, see bin_gaussians).
+    double shrink = 1.0;
+    const double o = static_cast<double>(op[g_]);
+    if (min_alpha > 0 && o > min_alpha) {
+      const double c2 = 2.0 * std::log(o / min_alpha);
+      if (c2 < in.cut2[g_]) {
+        shrink = std::sqrt(c2) / cutoff;
+        in.cut2[g_] = c2;
+      }
+    }
+    for (int u = 0; u < 3; ++u) in.radius[3 * g_ + u] = static_cast<scalar_t>(shrink * radius_b[3 * bq + u]);
   }
   in.cls.resize(B * Q * C);
   for (int64_t bq = 0; bq < B * Q; ++bq) {
@@ -440,7 +453,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
                                              at::Tensor probs,
                                              std::vector<double> origin, double vs, std::vector<int64_t> dims,
                                              double cutoff, double eps, double min_occupancy, double min_opacity,
-                                             int64_t num_times, at::Tensor allowed, at::Tensor centre_x,
+                                             double min_alpha, int64_t num_times, at::Tensor allowed, at::Tensor centre_x,
                                              at::Tensor centre_y, at::Tensor centre_z) {
   TORCH_CHECK(means.dim() == 3 && means.size(2) == 3, "splat kernel: means must be [N, Q, 3]");
   const int64_t N = means.size(0), Q = means.size(1);
@@ -470,14 +483,15 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
   at::Tensor index_t, label_t, prob_t, centre_t;
 
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gem_splat_sparse_forward", [&] {
-    const SliceInputs<scalar_t> in = prepare_slices<scalar_t>(means, cov, prec, opac, probs, num_times,
-                                                               std::sqrt(g.cut2));
+    TORCH_CHECK_VALUE(min_alpha >= 0 && min_alpha < 1, "splat kernel: min_alpha must be in [0, 1)");
+    const SliceInputs<scalar_t> in = prepare_slices<scalar_t>(means, cov, prec, opac, probs, num_times, cutoff,
+                                                               min_alpha);
     const scalar_t* mu = means.data_ptr<scalar_t>();
     const scalar_t* P = in.prec.data();
     const scalar_t* op = opac.data_ptr<scalar_t>();
     const scalar_t* cl = in.cls.data();
     const scalar_t* rad = in.radius.data();
-    const Bins bins = bin_gaussians(mu, rad, op, N, Q, ntiles, g, min_opacity);
+    const Bins bins = bin_gaussians(mu, rad, op, N, Q, ntiles, g, std::max(min_opacity, min_alpha));
     struct Kept {
       std::vector<int64_t> voxel, label;
       std::vector<scalar_t> occupancy;
@@ -513,7 +527,9 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
         for (int64_t m = bins.start[w]; m < bins.start[w + 1]; ++m) {
           const int64_t g_ = bins.members[m];
           const Box& b = bins.boxes[g_];
-          visit_rows<scalar_t>(mu + 3 * g_, P + 6 * g_, op[g_], b, std::max(b.i0, xlo), std::min(b.i1, xhi), g,
+          Grid gg = g;  // this Gaussian's cut-off
+          gg.cut2 = in.cut2[g_];
+          visit_rows<scalar_t>(mu + 3 * g_, P + 6 * g_, op[g_], b, std::max(b.i0, xlo), std::min(b.i1, xhi), gg,
                                n * V, WholeRows{}, [&](int64_t v, int64_t len, const scalar_t* ab) {
             double* t = trv + v;
             for (int64_t u = 0; u < len; ++u) t[u] *= 1.0 - static_cast<double>(ab[u]);
@@ -557,7 +573,9 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
           scalar_t csum = 0;
           for (int64_t cc = 0; cc < C; ++cc) { c[cc] = cg[cc]; csum += cg[cc]; }
           const scalar_t* cp = c.data();
-          replay_rows<scalar_t>(mu + 3 * g_, P + 6 * g_, b, std::max(b.i0, xlo), std::min(b.i1, xhi), g,
+          Grid gg = g;
+          gg.cut2 = in.cut2[g_];
+          replay_rows<scalar_t>(mu + 3 * g_, P + 6 * g_, b, std::max(b.i0, xlo), std::min(b.i1, xhi), gg,
                                 n * V, replay, kept_range, [&](int64_t v, int64_t len, const scalar_t* ab) {
             for (int64_t u = 0; u < len; ++u) {
               const int32_t k = slotv[v + u];
@@ -726,9 +744,14 @@ std::vector<at::Tensor> splat_backward(at::Tensor grad_out, at::Tensor out, at::
 
 }  // namespace
 
+// The kernels touch no Python object, so they run with the GIL released: a splat (tens to hundreds of ms) must
+// not stall the caller's other Python threads (in gem_node: the executor taking camera messages, the query
+// service) as torch's own ops do not.
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("forward", &splat_forward, "Gaussian-to-voxel splat forward (CPU)");
+  using release_gil = py::call_guard<py::gil_scoped_release>;
+  m.def("forward", &splat_forward, "Gaussian-to-voxel splat forward (CPU)", release_gil());
   m.def("sparse_forward", &splat_sparse_forward,
-        "Inference-only sparse splat (CPU): indices, labels, occupancy and centres of the occupied voxels");
-  m.def("backward", &splat_backward, "Gaussian-to-voxel splat backward (CPU)");
+        "Inference-only sparse splat (CPU): indices, labels, occupancy and centres of the occupied voxels",
+        release_gil());
+  m.def("backward", &splat_backward, "Gaussian-to-voxel splat backward (CPU)", release_gil());
 }

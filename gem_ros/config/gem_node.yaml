@@ -70,6 +70,11 @@ gem_node:
     output_grid: [0.0]
     # torch.set_num_threads for CPU inference (0 = torch's default).
     num_threads: 0
+    # s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The inference thread gives up and
+    # retakes the GIL around each of its ~1,000 torch calls per keyframe; with the executor's threads busy in
+    # Python each retake can wait up to this long. Set by gem_node's main, not by a GemNode built in another
+    # process.
+    python_switch_interval: 0.0001
     # s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside (0, model
     # horizon].
     horizons: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
@@ -93,6 +98,10 @@ gem_node:
     history_tolerance: 0.1
     # Occupancy probability threshold of the published clouds and the default of the query service.
     min_probability: 0.5
+    # Splat approximation of the clouds and the query service: a Gaussian's contribution to a voxel below this
+    # is left out (1/255, as 3D Gaussian Splatting's rasteriser; each voxel's occupancy moves by at most the
+    # sum of what is left out). 0 = exact, as gem-bag-infer and gem-eval.
+    splat_min_alpha: 0.00392156862745098
     # Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference.
     publish_gaussians: true
     # Publish ~/gaussian_markers (visualization_msgs/MarkerArray).
