@@ -10,6 +10,7 @@ encoded once up front, as a bag holds them, and sent ``--camera-gap`` apart, as 
   (``last_latency_ms``: from the frame being complete in the node to its last cloud published), which
   leaves out DDS delivery and this process's deserialisation of the clouds;
 - service latency of ``~/query_occupancy`` at a random t in (0, 3] s;
+- ``machine_probe_ms``: a fixed single-thread workload timed before the node starts (the host's speed);
 - the node's VmRSS, sampled every keyframe after a warm-up: growth in percent = median of the last minute
   over the median of the first minute (the resident set breathes by a few percent with each keyframe's
   transient clouds and tensors, so single first/last samples are mostly noise; they, the minimum and the
@@ -42,6 +43,26 @@ def _pct(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
+def machine_probe_ms() -> float:
+    """Median ms of a fixed single-thread workload (1024² float32 matmuls): the host's speed when the run
+    starts, so that figures from a VM whose speed drifts can be compared."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        a = torch.randn(1024, 1024, generator=torch.Generator().manual_seed(0))
+        times = []
+        for _ in range(7):
+            t0 = time.perf_counter()
+            for _ in range(4):
+                a @ a
+            times.append((time.perf_counter() - t0) * 1e3)
+        return round(statistics.median(times), 1)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=600.0, help="seconds of looped replay (default 600)")
@@ -72,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     def report(obj: dict) -> None:
         print(json.dumps(obj) if args.json else "  ".join(f"{k}={v}" for k, v in obj.items()), flush=True)
 
+    probe_ms = machine_probe_ms()
     with NodeProcess(domain, ros_args) as node, GraphProbe(domain, "gem_bench") as probe:
         for topic in horizons:
             probe.subscribe(PointCloud2, topic, depth=10)
@@ -148,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         last = [r for t, r in rss if t >= rss[-1][0] - window]
         growth = (100.0 * (statistics.median(last) - statistics.median(first)) / statistics.median(first)
                   if len(rss) >= 2 else float("nan"))
-        report({"final": True, "preset": args.preset, "duration_s": args.duration, "keyframes_sent": k,
+        report({"final": True, "preset": args.preset, "duration_s": args.duration,
+                "machine_probe_ms": probe_ms, "keyframes_sent": k,
                 "forecasts_measured": len(e2e),
                 "e2e_ms_mean": round(statistics.fmean(e2e) * 1e3, 1) if e2e else None,
                 "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "e2e_ms_p95": round(_pct(e2e, 0.95) * 1e3, 1),
