@@ -94,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(obj) if args.json else "  ".join(f"{k}={v}" for k, v in obj.items()), flush=True)
 
     probe_ms = machine_probe_ms()
+    # The looped frames' JPEGs, encoded once before the node starts: a bag replay sends stored bytes, it does
+    # not encode, so the encoding (~50 ms of CPU per frame of six 450x800 images) must not compete with the node.
+    stamps = [1_000 * NS + i * NS // 2 for i in range(max(1, int(args.loop * 2)))]
+    encoded = {s: {cam: rig.image_msg(cam, s) for cam in range(len(rig.cameras))} for s in stamps}
     with NodeProcess(domain, ros_args) as node, GraphProbe(domain, "gem_bench") as probe:
         for topic in horizons:
             probe.subscribe(PointCloud2, topic, depth=10)
@@ -106,18 +110,13 @@ def main(argv: list[str] | None = None) -> int:
         rss: list[tuple[float, int]] = []
         start = time.monotonic()
         next_report = start + args.interval
-        loop_frames = max(1, int(args.loop * 2))
-        # The looped frames' JPEGs, encoded once: a bag replay sends stored bytes, it does not encode, so the
-        # encoding (~50 ms of CPU per frame of six 450x800 images) must not compete with the node here.
-        stamps = [1_000 * NS + i * NS // 2 for i in range(loop_frames)]
-        encoded = {s: {cam: rig.image_msg(cam, s) for cam in range(len(rig.cameras))} for s in stamps}
         k = 0
         seen: set[int] = set()
         arrivals: dict[int, dict[str, float]] = {}   # observation stamp -> {horizon topic: arrival time}
         node_latency: dict[str, float] = {}          # inference count -> the node's own latency (diagnostics)
         stage_ms: dict[str, dict[str, float]] = {}   # stage -> inference count -> ms (diagnostics)
         while time.monotonic() - start < args.duration:
-            stamp = stamps[k % loop_frames]
+            stamp = stamps[k % len(stamps)]
             probe.publish_frame(rig, stamp, images=encoded[stamp], gap_s=args.camera_gap)
             sent[stamp] = time.monotonic()
             seen.discard(stamp)          # a looped stamp is a new observation

@@ -445,7 +445,10 @@ SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& 
 // exp: 200 -> 140 ms for six horizons of the shipped model), restricted to the k range of kept voxels of each
 // (i, j) row, and accumulates the mass M and the class sums m_c only for the kept voxels, by the same
 // operations in the same order as splat_forward (so, given the same inputs, the same values as the dense output).
-// The selection is gem_core.splat's dense one, exactly (see below); allowed: empty or a bool [C] label mask;
+// min_alpha > 0 (an approximation; 0 = exact) leaves out lane values a < min_alpha: each slice Gaussian gets
+// its own cut-off d² <= min(cutoff², 2 ln(o / min_alpha)) and box (prepare_slices), and those with
+// o <= min_alpha are not binned. With min_alpha = 0 the selection is gem_core.splat's dense one, exactly (see below);
+// allowed: empty or a bool [C] label mask;
 // centre_x/y/z: [X], [Y], [Z] voxel-centre coordinates. Returns {index [K, 5] int64 (b, t, i, j, k) with
 // n = b·num_times + t, label [K] int64 (argmax over c of (1 - T) m_c / M), occupancy [K] (1 - T),
 // centre [K, 3]}.
@@ -469,6 +472,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
     TORCH_CHECK(t->scalar_type() == means.scalar_type(), "splat kernel: inputs must share one dtype");
   }
   TORCH_CHECK(cutoff > 0, "splat kernel: cutoff must be positive");
+  TORCH_CHECK_VALUE(min_alpha >= 0 && min_alpha < 1, "splat kernel: min_alpha must be in [0, 1)");
   const Grid g = make_grid(origin, vs, dims, cutoff * cutoff, eps);
   const int64_t C = probs.size(2) - 1;
   const int64_t V = g.X * g.Y * g.Z;
@@ -483,7 +487,6 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
   at::Tensor index_t, label_t, prob_t, centre_t;
 
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gem_splat_sparse_forward", [&] {
-    TORCH_CHECK_VALUE(min_alpha >= 0 && min_alpha < 1, "splat kernel: min_alpha must be in [0, 1)");
     const SliceInputs<scalar_t> in = prepare_slices<scalar_t>(means, cov, prec, opac, probs, num_times, cutoff,
                                                                min_alpha);
     const scalar_t* mu = means.data_ptr<scalar_t>();
