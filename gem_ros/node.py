@@ -2,7 +2,7 @@
 
 Data path: camera messages -> :class:`~gem_ros.sync.CameraSynchroniser` (6-camera frame) + nearest
 odometry pose -> :class:`~gem_ros.sync.FrameHistory` (2 s) -> on each keyframe (or at a fixed rate) a
-worker thread runs :class:`ForecastRunner` (decode + encode only the frames not yet cached, then GEM's
+compute thread runs :class:`ForecastRunner` (decode + encode only the frames not yet cached, then GEM's
 forward) -> the Gaussian world is kept -> per horizon ``slice_at`` + ``splat_sparse`` -> PointCloud2;
 plan -> Path; world -> gem_msgs/GaussianWorld + MarkerArray. ``~/query_occupancy`` slices the kept world
 at any t in the horizon without re-running the encoder.
@@ -24,7 +24,9 @@ import sys
 import threading
 import time
 from collections import Counter
+from concurrent.futures import Future
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 import rclpy
@@ -103,6 +105,8 @@ class ForecastRunner:
         splat_backend: gem_core splat backend ("auto", "cpp", "torch").
         grid: the grid of the clouds and queries (default: the model's).
         encoder_precision: "float32", "bfloat16" or "auto" (see gem_core.backbone.encoder_inference_dtype).
+        runtime: "eager", or "torchscript" (gem_core.runtime.TracedStreamer: traced at construction and
+            checked against eager; if tracing or the check fails, eager is used and ``runtime_note`` says why).
 
     Raises:
         ValueError / FileNotFoundError: the checkpoint does not exist or does not match ``cfg``, or the
@@ -110,7 +114,7 @@ class ForecastRunner:
     """
 
     def __init__(self, cfg: ModelConfig, checkpoint: str, device: str, splat_backend: str = "auto",
-                 grid: GridConfig | None = None, encoder_precision: str = "float32") -> None:
+                 grid: GridConfig | None = None, encoder_precision: str = "float32", runtime: str = "eager") -> None:
         from gem_core.backbone import encoder_inference_dtype
         from gem_core.model import GEM
 
@@ -127,6 +131,17 @@ class ForecastRunner:
         self.encoder_dtype = encoder_inference_dtype(encoder_precision, self.device)
         self.model.encoder.set_inference_dtype(self.encoder_dtype)
         self.randomly_initialised = not checkpoint
+        self.traced = None
+        self.runtime, self.runtime_note = "eager", ""
+        if runtime == "torchscript":
+            from gem_core.runtime import TracedStreamer
+            try:
+                self.traced = TracedStreamer(self.model)
+                self.runtime = "torchscript"
+            except (RuntimeError, ValueError) as exc:  # the tracer's errors, or traced != eager
+                self.runtime_note = f"TorchScript unavailable ({type(exc).__name__}: {exc}); running eager"
+        elif runtime != "eager":
+            raise ValueError(f"unknown network runtime {runtime!r}: 'torchscript' or 'eager'")
         self.splat_backend = splat_backend
         self.grid = grid or cfg.grid
 
@@ -141,12 +156,13 @@ class ForecastRunner:
 
     def decode(self, frame: SyncedFrame, infos: list[tuple[np.ndarray, tuple[int, int]] | None],
                raw: bool) -> None:
-        """Decode and resize the frame's images into ``frame.cache`` ("images" [N, 3, H, W], "intrinsics" [N, 3, 3]).
+        """Decode and resize the frame's images into ``frame.cache``: "rgb" (N RGB uint8 [H, W, 3] arrays) and
+        "intrinsics" ([N, 3, 3] tensor). OpenCV and numpy only, no torch op: safe on any thread.
 
         Raises:
             InputRejected: NO_CAMERA_INFO or the decoder's reasons; ``detail`` names the camera index.
         """
-        if "images" in frame.cache:
+        if "rgb" in frame.cache:
             return
         images, ks = [], []
         for cam, msg in enumerate(frame.messages):
@@ -158,17 +174,18 @@ class ForecastRunner:
                 rgb, tf = (conv.decode_raw_image if raw else conv.decode_compressed_image)(msg, src_size, self.image_cfg)
             except InputRejected as exc:
                 raise InputRejected(exc.reason, f"camera {cam}: {exc.detail}") from None
-            images.append(conv.image_to_tensor(rgb))
-            ks.append(torch.from_numpy(tf.adjust_intrinsics(k)).float())
-        frame.cache["images"] = torch.stack(images)
-        frame.cache["intrinsics"] = torch.stack(ks)
+            images.append(rgb)
+            ks.append(tf.adjust_intrinsics(k))
+        frame.cache["rgb"] = images
+        frame.cache["intrinsics"] = torch.from_numpy(np.stack(ks).astype(np.float32))
 
     @torch.inference_mode()
     def encode(self, frames: list[SyncedFrame]) -> None:
         """Encoder features of every decoded frame not encoded yet, into ``frame.cache["features"]``."""
         for f in frames:
             if "features" not in f.cache:
-                f.cache["features"] = self.model.encode(f.cache["images"][None].to(self.device))
+                images = torch.stack([conv.image_to_tensor(rgb) for rgb in f.cache["rgb"]])[None].to(self.device)
+                f.cache["features"] = (self.traced or self.model).encode(images)
 
     @torch.inference_mode()
     def forecast(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray) -> Forecast:
@@ -196,8 +213,13 @@ class ForecastRunner:
             cam_to_ego=f32(np.broadcast_to(cam_to_ego, (t_count, n, 4, 4))),
             ego_to_current=f32(ego_to_current.numpy()), frame_times=f32(times), ego_state=f32(ego_state),
             ego_history=f32(history))
-        out = self.model(inp, features=[f.cache["features"] for f in frames])
-        return Forecast(world=out.world, waypoints=out.waypoints, observation_ns=now.stamp_ns,
+        features = [f.cache["features"] for f in frames]
+        if self.traced is not None:
+            world, waypoints = self.traced.forward(inp, features)
+        else:
+            out = self.model(inp, features=features)
+            world, waypoints = out.world, out.waypoints
+        return Forecast(world=world, waypoints=waypoints, observation_ns=now.stamp_ns,
                         horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt))
 
     @torch.inference_mode()
@@ -234,9 +256,21 @@ class GemNode(Node):
         log = self.get_logger()
         if self.p.num_threads:
             torch.set_num_threads(self.p.num_threads)
-        self.runner = ForecastRunner(self.cfg, self.p.checkpoint, self.p.device, self.p.splat_backend,
-                                     output_grid(self.p), self.p.encoder_precision)
-        self.runner.warm_up()
+        # One compute thread owns the model and runs every torch call of the node (see _work_loop); it builds
+        # the runner first, and a bad checkpoint is raised here.
+        self.lock = threading.Lock()
+        self._wake = threading.Condition(self.lock)
+        self._jobs: list[tuple[Callable[[], Any], Future]] = []   # work handed to the compute thread
+        self._work_pending = False
+        self._stopping = False
+        self._last_inferred_ns: int | None = None
+        self.runner: ForecastRunner | None = None
+        self._started = Future()
+        self._worker = threading.Thread(target=self._work_loop, name="gem_compute", daemon=True)
+        self._worker.start()
+        self._started.result()  # re-raises the runner's ValueError / FileNotFoundError
+        if self.runner.runtime_note:
+            log.warning(self.runner.runtime_note)
         if self.runner.randomly_initialised:
             why = ("the shipped model models/gem_small_synth.pt is not installed" if is_shipped_config(self.p)
                    else f"the shipped model fits only preset SMALL without overrides (this node: preset "
@@ -251,7 +285,6 @@ class GemNode(Node):
         self.extrinsics_source = ["parameter"] * n
         self.infos: list[tuple[np.ndarray, tuple[int, int]] | None] = [None] * n
 
-        self.lock = threading.Lock()
         self.sync = CameraSynchroniser(n, self.p.sync_tolerance)
         self.poses = PoseBuffer(span_s=max(5.0, 2 * self.p.history_length))
         self.history = FrameHistory(self.p.history_length, self.cfg.frame_dt, self.cfg.num_history,
@@ -308,16 +341,9 @@ class GemNode(Node):
         if self.p.inference_trigger == "fixed_rate":
             self.create_timer(1.0 / self.p.inference_rate, self._trigger, callback_group=timers)
 
-        self._wake = threading.Condition(self.lock)
-        self._service_active = 0                  # query-service calls running now
-        self._service_idle = threading.Condition(self.lock)
-        self._work_pending = False
-        self._stopping = False
-        self._last_inferred_ns: int | None = None
-        self._worker = threading.Thread(target=self._work_loop, name="gem_inference", daemon=True)
-        self._worker.start()
         log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
-                 f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}), "
+                 f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}, "
+                 f"{self.runner.runtime}), "
                  f"trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
 
     # --- bookkeeping ---------------------------------------------------------------------------------
@@ -467,21 +493,42 @@ class GemNode(Node):
         self._work_pending = True
         self._wake.notify()
 
+    # The compute thread. libgomp (torch's OpenMP) gives every thread that starts a parallel region its own
+    # team of worker threads, and once a process has more such threads than CPUs it stops spinning between
+    # regions (each op then waits to wake its team: measured 1.5-2x slower encoder, refiner and splat on the
+    # 2-core CI machine). So one thread runs all of the node's torch work, with the full team: it builds the
+    # runner, infers, and answers the query service's slices (handed over with _submit); input callbacks only
+    # decode with OpenCV / numpy.
     def _work_loop(self) -> None:
+        try:
+            self.runner = ForecastRunner(self.cfg, self.p.checkpoint, self.p.device, self.p.splat_backend,
+                                         output_grid(self.p), self.p.encoder_precision, self.p.network_runtime)
+            self.runner.warm_up()
+        except BaseException as exc:  # handed to __init__, which raises it
+            self._started.set_exception(exc)
+            return
+        self._started.set_result(None)
         while True:
             with self.lock:
-                while not self._work_pending and not self._stopping:
+                while not self._work_pending and not self._jobs and not self._stopping:
                     self._wake.wait(timeout=0.5)
                 if self._stopping:
-                    return
-                self._work_pending = False
-                frames = self.history.select()
-                if frames is None or frames[-1].stamp_ns == self._last_inferred_ns:
-                    continue
-                self._last_inferred_ns = frames[-1].stamp_ns
-                ready = self.frame_ready_wall.get(frames[-1].stamp_ns, time.monotonic())
-                cam_to_ego = self.cam_to_ego.copy()
-                infos = list(self.infos)
+                    jobs, self._jobs = self._jobs, []
+                    break
+                frames = None
+                if self._work_pending and not self._jobs:
+                    self._work_pending = False
+                    frames = self.history.select()
+                    if frames is not None and frames[-1].stamp_ns == self._last_inferred_ns:
+                        frames = None
+                if frames is not None:
+                    self._last_inferred_ns = frames[-1].stamp_ns
+                    ready = self.frame_ready_wall.get(frames[-1].stamp_ns, time.monotonic())
+                    cam_to_ego = self.cam_to_ego.copy()
+                    infos = list(self.infos)
+            self._run_jobs()
+            if frames is None:
+                continue
             try:
                 self._infer_and_publish(frames, cam_to_ego, infos, ready)
             except InputRejected as exc:
@@ -492,6 +539,31 @@ class GemNode(Node):
                 with self.lock:
                     self.rejected[RejectReason.INFERENCE_FAILED] += 1
                 self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
+        for _, future in jobs:
+            future.set_exception(RuntimeError("gem_node is shutting down"))
+
+    def _submit(self, fn: Callable[[], Any]) -> Future:
+        """Run ``fn`` on the compute thread, before its next inference step; returns its Future."""
+        future: Future = Future()
+        with self.lock:
+            if self._stopping:
+                future.set_exception(RuntimeError("gem_node is shutting down"))
+                return future
+            self._jobs.append((fn, future))
+            self._wake.notify()
+        return future
+
+    def _run_jobs(self) -> None:
+        """Run the submitted jobs (compute thread only). Called between inference steps, so that a query waits
+        for at most one step (an encode, the refiner or one horizon's splat), not a whole inference."""
+        with self.lock:
+            jobs, self._jobs = self._jobs, []
+        for fn, future in jobs:
+            if future.set_running_or_notify_cancel():
+                try:
+                    future.set_result(fn())
+                except BaseException as exc:
+                    future.set_exception(exc)
 
     def _camera_of(self, exc: InputRejected) -> int | None:
         if exc.detail.startswith("camera "):
@@ -500,7 +572,7 @@ class GemNode(Node):
 
     def _drop_frames(self, frames: list[SyncedFrame]) -> None:
         """Remove frames that failed to decode from the history. Lock held."""
-        bad = [f for f in frames if "images" not in f.cache]
+        bad = [f for f in frames if "rgb" not in f.cache]
         for f in bad[:1]:  # the first undecodable one (decoding stops there)
             if f in self.history.frames:
                 self.history.frames.remove(f)
@@ -513,14 +585,14 @@ class GemNode(Node):
         for f in frames:
             self.runner.decode(f, infos, raw)
         stages["decode"] = time.monotonic() - t0
-        # The work is done in steps (encode, refine, one splat per horizon); between steps the worker lets a
-        # pending query-service call run first, so that a query waits for at most one step, not a whole
-        # inference (both share the same few cores).
-        self._yield_to_service()
+        # The work is done in steps (encode, refine, one splat per horizon); between steps the compute thread
+        # answers pending query-service calls first, so that a query waits for at most one step, not a whole
+        # inference.
+        self._run_jobs()
         t0 = time.monotonic()
         self.runner.encode(frames)
         stages["encode"] = time.monotonic() - t0
-        self._yield_to_service()
+        self._run_jobs()
         t0 = time.monotonic()
         forecast = self.runner.forecast(frames, cam_to_ego)
         stages["refine"] = time.monotonic() - t0
@@ -530,7 +602,7 @@ class GemNode(Node):
         wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
         stages["splat"] = stages["publish"] = 0.0
         for h, pub in wanted:  # each cloud goes out as soon as it is ready
-            self._yield_to_service()
+            self._run_jobs()
             t0 = time.monotonic()
             (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability,
                                                                      min_alpha=self.p.splat_min_alpha)
@@ -560,27 +632,12 @@ class GemNode(Node):
         if trim:
             _release_free_memory()
 
-    def _yield_to_service(self, timeout: float = 0.5) -> None:
-        """Wait (at most ``timeout`` s) while query-service calls are running."""
-        with self.lock:
-            self._service_idle.wait_for(lambda: self._service_active == 0, timeout=timeout)
-
     def _wanted(self, pub) -> bool:
         """Whether to compute and publish on ``pub`` now (always, unless lazy_publishing and nobody listens)."""
         return not self.p.lazy_publishing or pub.get_subscription_count() > 0
 
     # --- service ---------------------------------------------------------------------------------------
     def _on_query(self, request, response):
-        with self.lock:
-            self._service_active += 1
-        try:
-            return self._answer_query(request, response)
-        finally:
-            with self.lock:
-                self._service_active -= 1
-                self._service_idle.notify_all()
-
-    def _answer_query(self, request, response):
         with self.lock:
             forecast = self.forecast
         response.success = False
@@ -605,11 +662,21 @@ class GemNode(Node):
         if not 0.0 < min_p <= 1.0:
             response.message = f"min_probability {min_p} must be in (0, 1]"
             return response
-        (centres, labels, prob), = self.runner.occupancy(forecast, [t], min_p, classes or None,
-                                                         min_alpha=self.p.splat_min_alpha)
+        runner, min_alpha = self.runner, self.p.splat_min_alpha
+        job = self._submit(lambda: (runner.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha)[0],
+                                    runner.plan_pose(forecast, t)))
+        try:
+            (centres, labels, prob), pose = job.result(timeout=self.p.query_timeout)
+        except TimeoutError:
+            job.cancel()
+            response.message = f"the compute thread did not answer within query_timeout = {self.p.query_timeout} s"
+            return response
+        except RuntimeError as exc:
+            response.message = str(exc)
+            return response
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         response.occupancy = conv.occupancy_cloud(header, centres, labels, prob)
-        response.planned_pose = conv.pose_stamped(header, *self.runner.plan_pose(forecast, t))
+        response.planned_pose = conv.pose_stamped(header, *pose)
         response.observation_stamp = header.stamp
         response.stamp = conv.ns_to_stamp(forecast.observation_ns + int(round(t * NS)))
         response.time_from_observation = t
@@ -645,6 +712,7 @@ class GemNode(Node):
                 "last_outputs": ",".join(self.last_outputs),
                 "last_stage_ms": ",".join(f"{k}={v * 1e3:.0f}" for k, v in self.last_stages.items()),
                 "encoder_dtype": str(self.runner.encoder_dtype).removeprefix("torch."),
+                "network_runtime": self.runner.runtime,
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
             }
@@ -671,7 +739,7 @@ class GemNode(Node):
 
     # --- shutdown --------------------------------------------------------------------------------------
     def close(self) -> None:
-        """Stop the inference worker (waits for a running inference to finish)."""
+        """Stop the compute thread (waits for a running inference to finish; pending queries fail)."""
         with self.lock:
             self._stopping = True
             self._wake.notify_all()

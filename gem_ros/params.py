@@ -27,6 +27,7 @@ IMAGE_TRANSPORTS = ("compressed", "raw")
 INFERENCE_TRIGGERS = ("keyframe", "fixed_rate")
 DEVICES = ("cpu", "cuda")
 SPLAT_BACKENDS = ("auto", "cpp", "torch")
+NETWORK_RUNTIMES = ("torchscript", "eager")
 
 
 class ParameterError(ValueError):
@@ -75,6 +76,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "encoder_precision": ("auto", "Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, about 3x faster "
                                   "there, else float32), 'float32' or 'bfloat16'. The refiner, heads and splat "
                                   "always run in float32."),
+    "network_runtime": ("torchscript", "How the network runs: 'torchscript' (encoder and refiner traced once at "
+                                       "start-up, a few seconds, and checked against eager; they then run in "
+                                       "C++ without taking Python's GIL per op: 1.3-2x faster in the node) or "
+                                       "'eager' (plain PyTorch, the reference)."),
     "splat_backend": ("auto", "gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), "
                               "'cpp' or 'torch'. The kernel is compiled (once) at start-up."),
     "output_grid": ([0.0], "Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, "
@@ -112,6 +117,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "lazy_publishing": (True, "Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic "
                               "has subscribers (as image_transport does); the plan, the diagnostics and the world "
                               "kept for the query service are always updated. false = always publish everything."),
+    "query_timeout": (5.0, "s a ~/query_occupancy call waits for the compute thread (which answers between the "
+                           "steps of an inference) before it fails with a message saying so."),
     "camera_timeout": (1.0, "s (wall clock) without a message before a camera is reported stale."),
     "time_jump_threshold": (1.0, "s: a stamp this far behind the newest one seen is a time jump backwards "
                                  "(e.g. a bag loop): the history is reset."),
@@ -136,6 +143,7 @@ class NodeParams:
     model_image_size: tuple[int, ...]
     device: str
     encoder_precision: str
+    network_runtime: str
     splat_backend: str
     output_grid: tuple[float, ...]
     num_threads: int
@@ -155,6 +163,7 @@ class NodeParams:
     publish_markers: bool
     max_markers: int
     lazy_publishing: bool
+    query_timeout: float
     camera_timeout: float
     time_jump_threshold: float
     diagnostics_period: float
@@ -256,6 +265,9 @@ def validate(values: dict[str, object]) -> NodeParams:
     if v["inference_trigger"] not in INFERENCE_TRIGGERS:
         raise ParameterError(f"parameter 'inference_trigger' must be one of {INFERENCE_TRIGGERS}, "
                              f"got {v['inference_trigger']!r}")
+    if v["network_runtime"] not in NETWORK_RUNTIMES:
+        raise ParameterError(f"parameter 'network_runtime' must be one of {NETWORK_RUNTIMES}, "
+                             f"got {v['network_runtime']!r}")
     if v["splat_backend"] not in SPLAT_BACKENDS:
         raise ParameterError(f"parameter 'splat_backend' must be one of {SPLAT_BACKENDS}, got {v['splat_backend']!r}")
     device = str(v["device"])
@@ -271,7 +283,7 @@ def validate(values: dict[str, object]) -> NodeParams:
     except ValueError as exc:
         raise ParameterError(f"parameter 'encoder_precision': {exc}") from None
     for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
-                "history_tolerance", "camera_timeout", "time_jump_threshold", "diagnostics_period"):
+                "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period"):
         x = float(v[key])  # type: ignore[arg-type]
         if not (math.isfinite(x) and x > 0):
             raise ParameterError(f"parameter '{key}' must be a positive finite number, got {v[key]!r}")

@@ -67,6 +67,8 @@ def test_overrides_map_into_model_config():
     ({"splat_min_alpha": 0.5}, "splat_min_alpha"),
     ({"python_switch_interval": 1.0}, "python_switch_interval"),
     ({"python_switch_interval": float("nan")}, "python_switch_interval"),
+    ({"network_runtime": "onnx"}, "network_runtime"),
+    ({"query_timeout": 0.0}, "query_timeout"),
 ])
 def test_bad_values_are_refused_with_the_reason(override, reason):
     with pytest.raises(ParameterError, match=reason):

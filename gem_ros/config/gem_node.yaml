@@ -61,6 +61,10 @@ gem_node:
     # Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, about 3x faster there, else float32),
     # 'float32' or 'bfloat16'. The refiner, heads and splat always run in float32.
     encoder_precision: auto
+    # How the network runs: 'torchscript' (encoder and refiner traced once at start-up, a few seconds, and
+    # checked against eager; they then run in C++ without taking Python's GIL per op: 1.3-2x faster in the
+    # node) or 'eager' (plain PyTorch, the reference).
+    network_runtime: torchscript
     # gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), 'cpp' or 'torch'.
     # The kernel is compiled (once) at start-up.
     splat_backend: auto
@@ -112,6 +116,9 @@ gem_node:
     # (as image_transport does); the plan, the diagnostics and the world kept for the query service are
     # always updated. false = always publish everything.
     lazy_publishing: true
+    # s a ~/query_occupancy call waits for the compute thread (which answers between the steps of an
+    # inference) before it fails with a message saying so.
+    query_timeout: 5.0
     # s (wall clock) without a message before a camera is reported stale.
     camera_timeout: 1.0
     # s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the
