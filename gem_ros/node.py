@@ -515,22 +515,21 @@ class GemNode(Node):
                 if self._stopping:
                     jobs, self._jobs = self._jobs, []
                     break
-                frames = None
-                if self._work_pending and not self._jobs:
-                    self._work_pending = False
-                    frames = self.history.select()
-                    if frames is not None and frames[-1].stamp_ns == self._last_inferred_ns:
-                        frames = None
-                if frames is not None:
-                    self._last_inferred_ns = frames[-1].stamp_ns
-                    ready = self.frame_ready_wall.get(frames[-1].stamp_ns, time.monotonic())
-                    cam_to_ego = self.cam_to_ego.copy()
-                    infos = list(self.infos)
+                try:
+                    work = self._take_work() if self._work_pending and not self._jobs else None
+                except Exception as exc:  # a bug here must not end the compute thread
+                    work = None
+                    self.rejected[RejectReason.INFERENCE_FAILED] += 1
+                    self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
             self._run_jobs()
-            if frames is None:
+            if work is None:
                 continue
+            frames, early, context = work
             try:
-                self._infer_and_publish(frames, cam_to_ego, infos, ready)
+                if early is not None:  # too little history yet: encode the newest keyframe now, not all later
+                    self.runner.encode([early])
+                else:
+                    self._infer_and_publish(frames, *context)
             except InputRejected as exc:
                 with self.lock:
                     self._reject(exc, self._camera_of(exc))
@@ -541,6 +540,22 @@ class GemNode(Node):
                 self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
         for _, future in jobs:
             future.set_exception(RuntimeError("gem_node is shutting down"))
+
+    def _take_work(self) -> tuple[list[SyncedFrame], SyncedFrame | None, tuple] | None:
+        """What the compute thread does next for a trigger (lock held): (frames, None, (cam_to_ego, infos,
+        ready)) to infer, ([newest], newest, ()) to encode the newest keyframe ahead while the history is too
+        short, or None (nothing new)."""
+        self._work_pending = False
+        frames = self.history.select()
+        if frames is None:
+            newest = self.history.newest
+            return None if newest is None or "rgb" not in newest.cache or "features" in newest.cache else \
+                ([newest], newest, ())
+        if frames[-1].stamp_ns == self._last_inferred_ns:
+            return None
+        self._last_inferred_ns = frames[-1].stamp_ns
+        ready = self.frame_ready_wall.get(frames[-1].stamp_ns, time.monotonic())
+        return frames, None, (self.cam_to_ego.copy(), list(self.infos), ready)
 
     def _submit(self, fn: Callable[[], Any]) -> Future:
         """Run ``fn`` on the compute thread, before its next inference step; returns its Future."""
@@ -589,9 +604,13 @@ class GemNode(Node):
         # answers pending query-service calls first, so that a query waits for at most one step, not a whole
         # inference.
         self._run_jobs()
-        t0 = time.monotonic()
-        self.runner.encode(frames)
-        stages["encode"] = time.monotonic() - t0
+        stages["encode"] = 0.0
+        for f in frames:  # normally only the newest is new; after a start or a reset, one step per frame
+            if "features" not in f.cache:
+                t0 = time.monotonic()
+                self.runner.encode([f])
+                stages["encode"] += time.monotonic() - t0
+                self._run_jobs()
         self._run_jobs()
         t0 = time.monotonic()
         forecast = self.runner.forecast(frames, cam_to_ego)
