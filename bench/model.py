@@ -6,17 +6,18 @@ slice the world at one t and splat it sparsely (``gem_core.splat.splat_sparse``)
 PAPER also runs when CUDA is present.
 
 Also: the node's per-keyframe splat (six horizons 0.5 ... 3 s, one sparse call each), and every row once per
-encoder precision (float32, and bfloat16 where ``encoder_precision: auto`` picks it, i.e. CPUs with AMX).
+encoder precision (float32, and bfloat16 where ``encoder_precision: auto`` picks it, i.e. CPUs with AMX) and
+per network runtime (``eager`` PyTorch, and ``torchscript``: gem_core.runtime.TracedStreamer, as gem_node runs it).
 ``--checkpoint`` times a trained model (e.g. the shipped ``models/gem_small_synth.pt``, whose 2 m Gaussians
 make the splat far dearer than a random initialisation's) instead of a random one.
 
 Usage::
 
     .venv/bin/python bench/model.py [--preset SMALL] [--checkpoint models/gem_small_synth.pt] [--device cpu]
-        [--repeats 10] [--encoder-precision float32 --encoder-precision bfloat16] [--json]
+        [--repeats 10] [--encoder-precision float32 --encoder-precision bfloat16] [--runtime eager] [--json]
 
-``--json`` prints one JSON object per line with keys name, preset, device, encoder_dtype, median_ms, peak_mb,
-params.
+``--json`` prints one JSON object per line with keys name, preset, device, encoder_dtype, runtime, median_ms,
+peak_mb, params.
 """
 
 from __future__ import annotations
@@ -63,8 +64,9 @@ def _median_ms(fn, device: torch.device, repeats: int, warmup: int = 2) -> float
 
 
 def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int,
-                 encoder_dtype: torch.dtype = torch.float32, checkpoint: str | None = None) -> list[dict]:
-    """Rows {name, preset, device, encoder_dtype, median_ms, peak_mb, params} for one preset on one device."""
+                 encoder_dtype: torch.dtype = torch.float32, checkpoint: str | None = None,
+                 runtime: str = "eager") -> list[dict]:
+    """Rows {name, preset, device, encoder_dtype, runtime, median_ms, peak_mb, params} for one preset on one device."""
     torch.manual_seed(0)
     if checkpoint:
         from gem_core.checkpoint import load_model
@@ -77,22 +79,31 @@ def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int
     inp = GEMInput.example(cfg).to(device)
     rows = []
     dtype_name = str(encoder_dtype).removeprefix("torch.")
+    if runtime == "torchscript":
+        from gem_core.runtime import TracedStreamer
+
+        traced = TracedStreamer(model)
+        encode, forward = traced.encode, lambda x, feats: traced.forward(x, feats)[0]
+    else:
+        encode, forward = model.encode, lambda x, feats: model(x, features=feats).world
     with torch.inference_mode():
         cache = list(model(inp).frame_features)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
 
         def per_frame() -> None:
-            new = model.encode(inp.images[:, -1])
-            model(inp, features=cache[1:] + [new])
+            forward(inp, cache[1:] + [encode(inp.images[:, -1])])
 
         rows.append({"name": "per_frame", "preset": name, "device": str(device),
                      "median_ms": _median_ms(per_frame, device, repeats), "peak_mb": _peak_mb(device),
                      "params": params})
         rows.append({"name": "encode_frame", "preset": name, "device": str(device),
-                     "median_ms": _median_ms(lambda: model.encode(inp.images[:, -1]), device, repeats),
+                     "median_ms": _median_ms(lambda: encode(inp.images[:, -1]), device, repeats),
                      "peak_mb": _peak_mb(device), "params": params})
-        world = model(inp, features=cache).world
+        rows.append({"name": "refine", "preset": name, "device": str(device),
+                     "median_ms": _median_ms(lambda: forward(inp, cache), device, repeats),
+                     "peak_mb": _peak_mb(device), "params": params})
+        world = forward(inp, cache)
         try:
             from gem_core.splat import splat_sparse
         except ImportError:  # the splat module has not landed in this checkout
@@ -112,6 +123,7 @@ def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int
                          "peak_mb": _peak_mb(device), "params": params})
     for row in rows:
         row["encoder_dtype"] = dtype_name
+        row["runtime"] = runtime
     return rows
 
 
@@ -125,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default=None, help="a trained model of the (single) preset")
     parser.add_argument("--encoder-precision", choices=ENCODER_PRECISIONS, action="append",
                         help="encoder precision(s) (default: float32, plus what 'auto' picks if different)")
+    parser.add_argument("--runtime", choices=("eager", "torchscript"), action="append",
+                        help="network runtime(s) (default: both)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
     if args.threads:
@@ -145,12 +159,13 @@ def main(argv: list[str] | None = None) -> int:
             dtype = encoder_inference_dtype(precision, device)
             if dtype not in dtypes:
                 dtypes.append(dtype)
-        for dtype in dtypes:
-            for row in bench_preset(name, PRESETS[name], device, args.repeats, dtype, args.checkpoint):
+        for dtype, runtime in [(d, r) for d in dtypes for r in args.runtime or ["eager", "torchscript"]]:
+            for row in bench_preset(name, PRESETS[name], device, args.repeats, dtype, args.checkpoint, runtime):
                 if args.json:
                     print(json.dumps(row), flush=True)
                 else:
-                    print(f"{row['preset']:>16} {row['device']:>6} {row['encoder_dtype']:>8} {row['name']:>16}: "
+                    print(f"{row['preset']:>16} {row['device']:>6} {row['encoder_dtype']:>8} {row['runtime']:>11} "
+                          f"{row['name']:>16}: "
                           f"{row['median_ms']:9.1f} ms  peak {row['peak_mb']:8.0f} MiB  params {row['params']:,}",
                           flush=True)
     return 0

@@ -10,14 +10,16 @@ encoded once up front, as a bag holds them, and sent ``--camera-gap`` apart, as 
   (``last_latency_ms``: from the frame being complete in the node to its last cloud published), which
   leaves out DDS delivery and this process's deserialisation of the clouds;
 - service latency of ``~/query_occupancy`` at a random t in (0, 3] s;
-- ``machine_probe_ms``: a fixed single-thread workload timed before the node starts (the host's speed);
+- ``machine_probe_ms``: a fixed single-thread workload timed before the node starts (the host's speed), and
+  ``machine_probe_ms_end`` after the replay (a VM whose speed drifts shows here);
 - the node's VmRSS, sampled every keyframe after a warm-up: growth in percent = median of the last minute
   over the median of the first minute (the resident set breathes by a few percent with each keyframe's
   transient clouds and tensors, so single first/last samples are mostly noise; they, the minimum and the
   maximum are reported too).
 
 Usage: ``python -m bench.node [--duration 600] [--preset SMALL] [--json]``; --json prints one object per
-line (one per report interval, then a summary with "final": true).
+line (one per report interval, with the medians of that interval as well as the cumulative ones, then a
+summary with "final": true).
 """
 
 from __future__ import annotations
@@ -114,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         seen: set[int] = set()
         arrivals: dict[int, dict[str, float]] = {}   # observation stamp -> {horizon topic: arrival time}
         node_latency: dict[str, float] = {}          # inference count -> the node's own latency (diagnostics)
+        marks = {"e2e": 0, "service": 0, "stages": set()}  # where the current report interval starts
         stage_ms: dict[str, dict[str, float]] = {}   # stage -> inference count -> ms (diagnostics)
         while time.monotonic() - start < args.duration:
             stamp = stamps[k % len(stamps)]
@@ -160,17 +163,26 @@ def main(argv: list[str] | None = None) -> int:
                 rss.append((time.monotonic() - start, r))
             if time.monotonic() >= next_report:
                 next_report += args.interval
+                fresh = {name: [ms for n, ms in v.items() if n not in marks["stages"]] for name, v in stage_ms.items()}
                 report({"elapsed_s": round(time.monotonic() - start, 1), "keyframes_sent": k,
                         "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1),
+                        "interval_e2e_ms_p50": round(_pct(e2e[marks["e2e"]:], 0.5) * 1e3, 1),
+                        "interval_service_ms_p50": round(_pct(service[marks["service"]:], 0.5) * 1e3, 1),
+                        "interval_stage_ms_p50": {name: round(_pct(v, 0.5), 1) for name, v in fresh.items() if v},
+                        "interval_node_latency_ms_p50": round(_pct([x for n, x in node_latency.items()
+                                                                     if n not in marks["stages"]], 0.5) * 1e3, 1),
                         "rss_mib": round((rss[-1][1] if rss else 0) / 1024, 1)})
+                marks = {"e2e": len(e2e), "service": len(service),
+                         "stages": {n for v in stage_ms.values() for n in v} | set(node_latency)}
             time.sleep(max(0.0, tick - time.monotonic()))
         window = min(60.0, (rss[-1][0] - rss[0][0]) / 4) if len(rss) >= 2 else 0.0
         first = [r for t, r in rss if t <= rss[0][0] + window]
         last = [r for t, r in rss if t >= rss[-1][0] - window]
         growth = (100.0 * (statistics.median(last) - statistics.median(first)) / statistics.median(first)
                   if len(rss) >= 2 else float("nan"))
+        probe_end_ms = machine_probe_ms()  # after the replay (the node is idle now)
         report({"final": True, "preset": args.preset, "duration_s": args.duration,
-                "machine_probe_ms": probe_ms, "keyframes_sent": k,
+                "machine_probe_ms": probe_ms, "machine_probe_ms_end": probe_end_ms, "keyframes_sent": k,
                 "forecasts_measured": len(e2e),
                 "e2e_ms_mean": round(statistics.fmean(e2e) * 1e3, 1) if e2e else None,
                 "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "e2e_ms_p95": round(_pct(e2e, 0.95) * 1e3, 1),

@@ -231,7 +231,9 @@ def occupancy_cloud(header: Header, centres: np.ndarray, labels: np.ndarray, pro
     arr["probability"] = np.asarray(probability, dtype=np.float32)
     msg = PointCloud2(header=header, height=1, width=n, fields=list(OCCUPANCY_FIELDS), is_bigendian=False,
                       point_step=_OCCUPANCY_DTYPE.itemsize, row_step=_OCCUPANCY_DTYPE.itemsize * n, is_dense=True)
-    msg.data = arr.tobytes()
+    data = array.array("B")
+    data.frombytes(arr.view(np.uint8))  # one copy into the message's own buffer (tobytes + array() would be two)
+    msg.data = data
     return msg
 
 

@@ -170,6 +170,7 @@ class GraphProbe:
         self.arrival: dict[str, list[float]] = {}
         self._cv = threading.Condition()
         self._stop = False
+        self._clients: dict[tuple[type, str], Any] = {}
         self._spinner = threading.Thread(target=self._spin, daemon=True)
         self.image_pubs = [self.node.create_publisher(CompressedImage, f"/{c}/image_raw/compressed",
                                                       qos_profile_sensor_data) for c in CAMERA_CHANNELS]
@@ -221,20 +222,25 @@ class GraphProbe:
         return False
 
     def call(self, srv_type: type, name: str, request: Any, timeout: float) -> Any:
-        """Call a service (waiting for it first); returns the response or raises TimeoutError."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            if not client.wait_for_service(timeout_sec=timeout):
-                raise TimeoutError(f"service {name} did not appear within {timeout} s")
-            future = client.call_async(request)
-            deadline = time.monotonic() + timeout
-            while not future.done():
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"service {name} did not answer within {timeout} s")
-                time.sleep(0.01)
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+        """Call a service (waiting for it first); returns the response or raises TimeoutError.
+
+        The client is made once per (type, name) and kept, as a real caller keeps it: a new client's
+        discovery (tens of ms) is not part of a call's latency. The answer is waited for on an Event set by
+        the future, not by polling.
+        """
+        key = (srv_type, name)
+        client = self._clients.get(key)
+        if client is None:
+            client = self._clients[key] = self.node.create_client(srv_type, name)
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"service {name} did not appear within {timeout} s")
+        done = threading.Event()
+        future = client.call_async(request)
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            client.remove_pending_request(future)
+            raise TimeoutError(f"service {name} did not answer within {timeout} s")
+        return future.result()
 
     def publish_camera_infos(self, rig: SyntheticCameras, stamp_ns: int) -> None:
         """Publish every camera's CameraInfo (before the first frame: the node needs K to use an image)."""

@@ -87,8 +87,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                            "smaller or coarser grid makes splatting cheaper."),
     "num_threads": (0, "torch.set_num_threads for CPU inference (0 = torch's default)."),
     "python_switch_interval": (0.0001, "s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The "
-                                       "inference thread gives up and retakes the GIL around each of its ~1,000 "
-                                       "torch calls per keyframe; with the executor's threads busy in Python "
+                                       "compute thread gives up and retakes the GIL around each Python-level "
+                                       "torch call (slicing, splat set-up; every network op with "
+                                       "network_runtime 'eager'); with the executor's threads busy in Python "
                                        "each retake can wait up to this long. Set by gem_node's main, not by a "
                                        "GemNode built in another process."),
     "horizons": ([0.5, 1.0, 1.5, 2.0, 2.5, 3.0],

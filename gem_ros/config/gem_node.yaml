@@ -74,10 +74,10 @@ gem_node:
     output_grid: [0.0]
     # torch.set_num_threads for CPU inference (0 = torch's default).
     num_threads: 0
-    # s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The inference thread gives up and
-    # retakes the GIL around each of its ~1,000 torch calls per keyframe; with the executor's threads busy in
-    # Python each retake can wait up to this long. Set by gem_node's main, not by a GemNode built in another
-    # process.
+    # s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The compute thread gives up and
+    # retakes the GIL around each Python-level torch call (slicing, splat set-up; every network op with
+    # network_runtime 'eager'); with the executor's threads busy in Python each retake can wait up to this
+    # long. Set by gem_node's main, not by a GemNode built in another process.
     python_switch_interval: 0.0001
     # s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside (0, model
     # horizon].
