@@ -20,14 +20,12 @@ import ctypes
 import ctypes.util
 import importlib.util
 import math
-import queue
 import sys
 import threading
 import time
 from collections import Counter
 from concurrent.futures import Future
 from dataclasses import dataclass
-from functools import partial
 from typing import Any, Callable
 
 import numpy as np
@@ -269,11 +267,8 @@ class GemNode(Node):
         self.runner: ForecastRunner | None = None
         self._started = Future()
         self._worker = threading.Thread(target=self._work_loop, name="gem_compute", daemon=True)
-        self._outbox: queue.Queue = queue.Queue(maxsize=64)  # publishing jobs, in order (None = stop)
-        self._publisher = threading.Thread(target=self._publish_loop, name="gem_publish", daemon=True)
         self._worker.start()
         self._started.result()  # re-raises the runner's ValueError / FileNotFoundError
-        self._publisher.start()
         if self.runner.runtime_note:
             log.warning(self.runner.runtime_note)
         if self.runner.randomly_initialised:
@@ -625,58 +620,34 @@ class GemNode(Node):
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
         stages["splat"] = stages["publish"] = 0.0
-        for h, pub in wanted:  # each cloud goes out as soon as it is ready (the publisher thread sends it)
+        for h, pub in wanted:  # each cloud goes out as soon as it is ready
             self._run_jobs()
             t0 = time.monotonic()
             (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability,
                                                                      min_alpha=self.p.splat_min_alpha)
-            stages["splat"] += time.monotonic() - t0
-            self._outbox.put(partial(self._publish_cloud, pub, header, centres, labels, prob, stages))
+            t1 = time.monotonic()
+            # Published here, not handed to another thread: the splat keeps both cores busy, so a second thread
+            # only slows it (measured: splat +12 %, publish 2x, end to end no better).
+            pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
+            stages["splat"] += t1 - t0
+            stages["publish"] += time.monotonic() - t1
+        latency = time.monotonic() - ready_wall
         plan_times = [k * self.cfg.frame_dt for k in range(self.cfg.num_waypoints + 1)]
         poses = np.array([self.runner.plan_pose(forecast, t) for t in plan_times])
-        messages = [(self.plan_pub, conv.plan_path(header, poses))]
+        self.plan_pub.publish(conv.plan_path(header, poses))
         outputs = [f"occupancy/{horizon_topic_suffix(h)}" for h, _ in wanted] + ["plan"]
         if self.world_pub is not None and self._wanted(self.world_pub):
-            messages.append((self.world_pub, conv.gaussian_world_msg(header, forecast.world, forecast.horizon)))
+            self.world_pub.publish(conv.gaussian_world_msg(header, forecast.world, forecast.horizon))
             outputs.append("gaussians")
         if self.marker_pub is not None and self._wanted(self.marker_pub):
-            messages.append((self.marker_pub, conv.gaussian_markers(header, forecast.world, self.p.max_markers)))
+            self.marker_pub.publish(conv.gaussian_markers(header, forecast.world, self.p.max_markers))
             outputs.append("gaussian_markers")
-        self._outbox.put(partial(self._finish_inference, messages, outputs, stages, ready_wall,
-                                 forecast.observation_ns))
-
-    # --- the publisher thread: builds and sends the clouds while the compute thread splats the next horizon;
-    # it runs no torch op (numpy and rclpy only), so it opens no OpenMP team (see _work_loop).
-    def _publish_loop(self) -> None:
-        while True:
-            job = self._outbox.get()
-            if job is None:
-                return
-            try:
-                job()
-            except Exception as exc:  # counted and logged; the node keeps running
-                with self.lock:
-                    self.rejected[RejectReason.INFERENCE_FAILED] += 1
-                self.get_logger().error(f"publishing failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
-
-    def _publish_cloud(self, pub, header: Header, centres: np.ndarray, labels: np.ndarray, prob: np.ndarray,
-                       stages: dict[str, float]) -> None:
-        t0 = time.monotonic()
-        pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
-        stages["publish"] += time.monotonic() - t0
-
-    def _finish_inference(self, messages: list, outputs: list[str], stages: dict[str, float], ready_wall: float,
-                          observation_ns: int) -> None:
-        """After an inference's last cloud went out (publisher thread): its latency, the plan and the rest."""
-        latency = time.monotonic() - ready_wall
-        for pub, msg in messages:
-            pub.publish(msg)
         with self.lock:
             self.last_outputs = outputs
             self.last_stages = stages
             self.inferences += 1
             self.latencies = (self.latencies + [latency])[-50:]
-            for stamp in [s for s in self.frame_ready_wall if s <= observation_ns]:
+            for stamp in [s for s in self.frame_ready_wall if s <= forecast.observation_ns]:
                 del self.frame_ready_wall[stamp]
             trim = self.inferences % 20 == 0
         if trim:
@@ -794,12 +765,7 @@ class GemNode(Node):
             self._stopping = True
             self._wake.notify_all()
         self._worker.join(timeout=10.0)
-        if self._publisher.is_alive():
-            try:
-                self._outbox.put(None, timeout=5.0)
-            except queue.Full:  # a stuck publisher: it is a daemon thread, the process ends anyway
-                return
-            self._publisher.join(timeout=5.0)
+
 
 
 def main(args: list[str] | None = None) -> int:
