@@ -103,9 +103,10 @@ gem_node:
     # Occupancy probability threshold of the published clouds and the default of the query service.
     min_probability: 0.5
     # Splat approximation of the clouds and the query service: a Gaussian's contribution to a voxel below this
-    # is left out (1/255, as 3D Gaussian Splatting's rasteriser; each voxel's occupancy moves by at most the
-    # sum of what is left out). 0 = exact, as gem-bag-infer and gem-eval.
-    splat_min_alpha: 0.00392156862745098
+    # is left out (each voxel's occupancy moves by at most the sum of what is left out). 0.05: the six-horizon
+    # splat 167 -> 112 ms and held-out IoU / mIoU no lower than exact (tools/min_alpha_study.py); 1/255 is 3D
+    # Gaussian Splatting's rule; 0 = exact, as gem-bag-infer and gem-eval.
+    splat_min_alpha: 0.05
     # Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference.
     publish_gaussians: true
     # Publish ~/gaussian_markers (visualization_msgs/MarkerArray).
