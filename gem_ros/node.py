@@ -62,7 +62,8 @@ def _release_free_memory() -> None:
 
     Every inference allocates and frees tens of MB in sizes that vary with the forecast (clouds of
     different lengths, from several threads); glibc keeps such freed chunks in its per-thread arenas, so
-    without a trim the resident size creeps up over hours although nothing is leaked.
+    without a trim the resident size ratchets up with each new high-water mark although nothing is
+    leaked. ~3 ms on a 600 MiB process (parameter ``memory_trim_every``).
     """
     global _LIBC
     if _LIBC is None:
@@ -642,6 +643,11 @@ class GemNode(Node):
         if self.marker_pub is not None and self._wanted(self.marker_pub):
             self.marker_pub.publish(conv.gaussian_markers(header, forecast.world, self.p.max_markers))
             outputs.append("gaussian_markers")
+        every = self.p.memory_trim_every
+        if every > 0 and (self.inferences + 1) % every == 0:  # the outputs are out: not in the latency
+            t0 = time.monotonic()
+            _release_free_memory()
+            stages["trim"] = time.monotonic() - t0
         with self.lock:
             self.last_outputs = outputs
             self.last_stages = stages
@@ -649,9 +655,6 @@ class GemNode(Node):
             self.latencies = (self.latencies + [latency])[-50:]
             for stamp in [s for s in self.frame_ready_wall if s <= forecast.observation_ns]:
                 del self.frame_ready_wall[stamp]
-            trim = self.inferences % 20 == 0
-        if trim:
-            _release_free_memory()
 
     def _wanted(self, pub) -> bool:
         """Whether to compute and publish on ``pub`` now (always, unless lazy_publishing and nobody listens)."""

@@ -92,6 +92,11 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                                        "network_runtime 'eager'); with the executor's threads busy in Python "
                                        "each retake can wait up to this long. Set by gem_node's main, not by a "
                                        "GemNode built in another process."),
+    "memory_trim_every": (1, "Inferences between glibc malloc_trim calls (0 = never; a no-op without glibc). Each "
+                             "inference frees tens of MB in sizes that vary with the forecast, and glibc keeps "
+                             "freed pages in its per-thread arenas: trimming after every inference (~3 ms, after "
+                             "the clouds are out) keeps the resident size ~60 MiB lower and flat over a looped "
+                             "replay; every 20 let it rise 4-7 % in 10 minutes."),
     "horizons": ([0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
                  "s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside "
                  "(0, model horizon]."),
@@ -150,6 +155,7 @@ class NodeParams:
     output_grid: tuple[float, ...]
     num_threads: int
     python_switch_interval: float
+    memory_trim_every: int
     horizons: tuple[float, ...]
     inference_trigger: str
     keyframe_rate: float
@@ -298,7 +304,7 @@ def validate(values: dict[str, object]) -> NodeParams:
     a = float(v["splat_min_alpha"])  # type: ignore[arg-type]
     if not 0.0 <= a < 0.5:
         raise ParameterError(f"parameter 'splat_min_alpha' must be in [0, 0.5), got {a}")
-    for key in ("max_markers", "model_num_gaussians", "num_threads"):
+    for key in ("max_markers", "model_num_gaussians", "num_threads", "memory_trim_every"):
         if int(v[key]) < 0:  # type: ignore[call-overload]
             raise ParameterError(f"parameter '{key}' must be >= 0, got {v[key]}")
     size = [int(x) for x in v["model_image_size"]]  # type: ignore[union-attr]

@@ -68,6 +68,7 @@ def test_overrides_map_into_model_config():
     ({"python_switch_interval": 1.0}, "python_switch_interval"),
     ({"python_switch_interval": float("nan")}, "python_switch_interval"),
     ({"network_runtime": "onnx"}, "network_runtime"),
+    ({"memory_trim_every": -1}, "memory_trim_every"),
     ({"query_timeout": 0.0}, "query_timeout"),
 ])
 def test_bad_values_are_refused_with_the_reason(override, reason):

@@ -79,6 +79,11 @@ gem_node:
     # network_runtime 'eager'); with the executor's threads busy in Python each retake can wait up to this
     # long. Set by gem_node's main, not by a GemNode built in another process.
     python_switch_interval: 0.0001
+    # Inferences between glibc malloc_trim calls (0 = never; a no-op without glibc). Each inference frees
+    # tens of MB in sizes that vary with the forecast, and glibc keeps freed pages in its per-thread arenas:
+    # trimming after every inference (~3 ms, after the clouds are out) keeps the resident size ~60 MiB lower
+    # and flat over a looped replay; every 20 let it rise 4-7 % in 10 minutes.
+    memory_trim_every: 1
     # s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside (0, model
     # horizon].
     horizons: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
