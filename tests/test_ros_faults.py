@@ -59,6 +59,8 @@ def test_faults_are_counted_and_the_node_survives():
         assert float(diag["python_switch_interval_s"]) == 0.0001, diag
         # network_runtime: torchscript (default): the traced graphs passed their check against eager.
         assert diag["network_runtime"] == "torchscript", diag
+        # memory_trim_every: 1 (default): freed heap handed back after every inference, timed as a stage.
+        assert "trim=" in diag["last_stage_ms"], diag
 
         # Undecodable JPEG, unknown format, wrong size: each on one camera of one keyframe.
         probe.publish_frame(rig, stamp, images={0: rig.image_msg(0, stamp, data=b"\xff\xd8 not a jpeg")})
