@@ -696,7 +696,7 @@ class GemNode(Node):
             response.message = f"the compute thread did not answer within query_timeout = {self.p.query_timeout} s"
             return response
         except Exception as exc:  # shutting down, or the slice failed: an answer, never a crashed executor
-            response.message = str(exc) if isinstance(exc, RuntimeError) else f"query failed: {type(exc).__name__}: {exc}"
+            response.message = f"query failed: {type(exc).__name__}: {exc}"
             return response
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         response.occupancy = conv.occupancy_cloud(header, centres, labels, prob)
