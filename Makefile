@@ -17,10 +17,10 @@ PYTEST_ARGS ?=
 MSG_FILES := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv vendor/*/msg/*.msg) msg_defs/CMakeLists.txt msg_defs/package.xml
 KERNEL_SOURCES := $(wildcard gem_core/kernels/*.cpp gem_core/kernels/*.py)
 
-.PHONY: help setup build kernels sample test demo bench lock clean
+.PHONY: help setup build kernels sample test test-slow demo bench lock clean
 
 help:
-	@echo "make setup | make test | make demo | make bench | make clean"
+	@echo "make setup | make test | make test-slow | make demo | make bench | make clean"
 
 setup: $(STAMPS)/deps $(STAMPS)/build $(STAMPS)/kernels
 
@@ -65,8 +65,13 @@ $(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels bags/make_sample.py
 
 sample: $(SAMPLE_BAG)/metadata.yaml
 
+# The fast tier (what CI runs): no test over 60 s, the whole run within minutes on 2 cores (setup.cfg's addopts
+# leave the slow tier out). test-slow: only the slow tier (long learning runs, PAPER-size passes).
 test: setup sample
-	source ./env.sh && python -m pytest -q -p no:cacheprovider $(PYTEST_ARGS) tests
+	source ./env.sh && python -m pytest -q -p no:cacheprovider --durations=15 $(PYTEST_ARGS) tests
+
+test-slow: setup sample
+	source ./env.sh && python -m pytest -q -p no:cacheprovider --durations=15 -m slow $(PYTEST_ARGS) tests
 
 # gem_node + gem-replay of the sample bag + the query service -> pictures and metrics in out/demo/ (~1 min).
 # To refresh the README's pictures after changing the shipped model:

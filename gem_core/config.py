@@ -162,11 +162,20 @@ class TrainConfig:
     # Per-class weights of the cross-entropy (18 values, Occ3D order); () = unweighted (the paper).
     # gem-train --class-weights balanced computes them from the training labels.
     class_weights: tuple[float, ...] = ()
+    # Supervise the present (t = 0, the keyframe's own labels) with the future times, as the paper
+    # supervises every training timestamp.
+    supervise_present: bool = True
+    # Deep supervision: the worlds of the earlier refiner blocks get the same occupancy loss (weighted
+    # ``deep_supervision_weight`` each; GaussianFormer / SparseBEV style). The plan reads the last block only.
+    deep_supervision: bool = False
+    deep_supervision_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
             raise ValueError(f"TrainConfig.class_weights must be 18 positive values (or empty), "
                              f"got {self.class_weights}")
+        if not self.deep_supervision_weight >= 0:
+            raise ValueError(f"TrainConfig.deep_supervision_weight must be >= 0, got {self.deep_supervision_weight}")
 
 
 
@@ -197,12 +206,17 @@ GAUSSIANS_6400 = replace(PAPER, num_gaussians=6_400)
 GAUSSIANS_12800 = replace(PAPER, num_gaussians=12_800)
 UNIFIED_VELOCITY = replace(PAPER, velocity_mode="unified")
 FULL_4D = replace(PAPER, covariance="full4d")
+PAPER_LIDAR = replace(PAPER, anchor_init="lidar")
+"""The paper's LiDAR-initialised row (Table 1): anchors from the keyframe's LIDAR_TOP points, μ_t = 0."""
+SMALL_LIDAR = replace(SMALL, anchor_init="lidar")
+"""SMALL with LiDAR-initialised anchors."""
 
 PRESETS: dict[str, ModelConfig] = {
     "PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400, "GAUSSIANS_12800": GAUSSIANS_12800,
-    "UNIFIED_VELOCITY": UNIFIED_VELOCITY, "FULL_4D": FULL_4D,
+    "UNIFIED_VELOCITY": UNIFIED_VELOCITY, "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR,
+    "SMALL_LIDAR": SMALL_LIDAR,
 }
 """Named presets, for command-line tools that pick one by name (``--preset SMALL``)."""
 
 __all__ += ["ModelConfig", "TrainConfig", "PAPER", "SMALL", "GAUSSIANS_6400", "GAUSSIANS_12800",
-            "UNIFIED_VELOCITY", "FULL_4D", "PRESETS"]
+            "UNIFIED_VELOCITY", "FULL_4D", "PAPER_LIDAR", "SMALL_LIDAR", "PRESETS"]

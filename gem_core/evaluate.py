@@ -68,6 +68,9 @@ class EvalReport:
     samples: int
     camera_mask: bool
     method: str
+    # t = 0 against the keyframe's own labels (model mode): the ceiling of every later horizon; copy-last is
+    # perfect there by construction. None in saved-prediction mode.
+    present: OccupancyMetrics | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready scores (NaN -> None); percentages are NOT applied here (fractions, metres)."""
@@ -94,7 +97,12 @@ class EvalReport:
                 "class_iou_per_step": occ.class_iou_per_step().tolist(),
             },
             "planning": None,
+            "present": None,
         }
+        if self.present is not None:
+            pr = self.present
+            out["present"] = {"miou": pr.miou_per_step()[0], "iou": pr.iou_per_step()[0],
+                              "class_iou": pr.class_iou_per_step().tolist()[0]}
         if self.planning is not None and self.planning.l2_count.sum() > 0:
             p = self.planning
             out["planning"] = {
@@ -121,6 +129,10 @@ def format_tables(report: dict[str, Any]) -> str:
         f"{name:<24} | " + " ".join(_fmt(occ["miou"][k]) for k in ("1s", "2s", "3s", "avg"))
         + "   | " + " ".join(_fmt(occ["iou"][k]) for k in ("1s", "2s", "3s", "avg")),
     ]
+    present = report.get("present")
+    if present is not None:
+        lines.append(f"{'present (t = 0)':<24} | mIoU {_fmt(present['miou'])}  IoU {_fmt(present['iou'])}"
+                     "   (the ceiling of every horizon)")
     plan = report.get("planning")
     lines.append("")
     if plan is None:
@@ -169,6 +181,7 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
     factor = coarsening_factor(label_grid, grid)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples)
     occ: OccupancyMetrics | None = None
+    present = OccupancyMetrics(1, use_camera_mask=camera_mask)
     plan: PlanningMetrics | None = None  # created on the first model batch; copy-last has no plan
     n = 0
     iterator = loader
@@ -182,20 +195,25 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
         if occ is None:
             occ = OccupancyMetrics(k, use_camera_mask=camera_mask)
         labels, mask = coarsen_labels(batch.future_labels, batch.future_mask, factor)
+        cur, cur_mask = coarsen_labels(batch.current_labels, batch.current_mask, factor)
         if baseline == "copy-last":
-            cur, _ = coarsen_labels(batch.current_labels, batch.current_mask, factor)
             pred = cur[:, None].expand_as(labels)
+            pred_now = cur
         else:
-            probs, out = predict_probabilities(model, batch, grid, static_world=baseline == "motion-off")
-            pred = probs.argmax(-1)
+            times = torch.cat([torch.zeros_like(batch.future_times[:, :1]), batch.future_times], dim=1)
+            probs, out = predict_probabilities(model, batch, grid, static_world=baseline == "motion-off",
+                                               times=times)
+            pred_all = probs.argmax(-1)
+            pred, pred_now = pred_all[:, 1:], pred_all[:, 0]
             if plan is None:
                 plan = PlanningMetrics(k)
             plan.update(out.waypoints, batch.future_waypoints, labels, grid)
         occ.update(pred, labels, mask)
+        present.update(pred_now, cur, cur_mask, step=0)
         n += batch.batch_size
     if occ is None:
         raise ValueError("the dataset is empty: nothing to evaluate")
-    return EvalReport(occupancy=occ, planning=plan, samples=n, camera_mask=camera_mask,
+    return EvalReport(occupancy=occ, planning=plan, samples=n, camera_mask=camera_mask, present=present,
                       method=method or ("GEM" if baseline == "none" else f"GEM {baseline}" if baseline == "motion-off"
                                         else "copy last GT"))
 

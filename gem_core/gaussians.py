@@ -181,7 +181,8 @@ class GaussianWorld(_TensorValue):
     """Structured 4D semantic Gaussians (GEM), batch first; validated on construction.
 
     Attributes:
-        means: [B, Q, 3] μ_s, metres, ego frame at t = 0.
+        means: [B, Q, 3] μ_s, metres: the position at t = μ_t, in the ego frame at μ_t (slice_at(t) moves it
+            by v (t − μ_t) into the ego frame at t).
         t_anchor: [B, Q] μ_t, seconds.
         vel_ego: [B, Q, 3] ego-induced scene velocity, m/s (z = 0).
         vel_dyn: [B, Q, 3] dynamic velocity, m/s (z = 0).

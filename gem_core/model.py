@@ -234,18 +234,13 @@ class GEM(nn.Module):
         return torch.stack(rows)
 
     # ------------------------------------------------------------------------------------------------
-    def _ground_velocity(self, world: GaussianWorld | FullGaussianWorld, ego_state: Tensor) -> Tensor:
-        """Velocity relative to the ground [B, Q, 3] m/s, steering the next block's temporal sampling."""
+    def _sampling_velocity(self, world: GaussianWorld | FullGaussianWorld) -> Tensor:
+        """The full velocity [B, Q, 3] m/s the world slices with: where the next block samples each Gaussian."""
         if isinstance(world, FullGaussianWorld):
-            cov = world.covariance  # [B, Q, 4, 4] (x, y, z, t)
+            cov = world.covariance  # [B, Q, 4, 4] (x, y, z, t): the slice's mean moves by Σ_st / Σ_tt
             apparent = cov[..., :3, 3] / cov[..., 3, 3, None]
-            apparent = torch.cat([apparent[..., :2], torch.zeros_like(apparent[..., 2:])], -1)
-        elif self.cfg.velocity_mode == "decoupled":
-            return world.alpha[..., None] * world.vel_dyn
-        else:
-            apparent = world.vel_ego
-        # Unified / full4d velocities are apparent (moving-ego) ones: remove the measured ego motion's share.
-        return apparent - ego_induced_velocity(world.means[..., :3], ego_state[:, [0, 1, 4]])
+            return torch.cat([apparent[..., :2], torch.zeros_like(apparent[..., 2:])], -1)
+        return world.velocity
 
     def _assemble(self, f: Tensor, anchor_logits: Tensor, ego_motion: Tensor | None) -> GaussianWorld | FullGaussianWorld:
         attrs: GaussianAttributes = self.heads(f)
@@ -289,17 +284,19 @@ class GEM(nn.Module):
                                      f"the input has B={b}, N={n}")
         anchor_logits = self.initial_anchors(b, getattr(inp, "lidar_points", None))
         f = self.gaussian_embed[None].expand(b, -1, -1)
-        ground_velocity = torch.zeros(b, self.cfg.num_gaussians, 3, device=f.device, dtype=f.dtype)
+        # Before any world exists, every Gaussian moves as the static scene does under the measured ego motion.
+        means0, _ = anchors_from_logits(anchor_logits, self.anchor_low, self.anchor_high)
+        velocity = ego_induced_velocity(means0, inp.ego_state[:, [0, 1, 4]])
         worlds = []
         ego_motion = None
         for block in self.blocks:
-            f, anchor_logits = block(f, anchor_logits, ground_velocity, features, inp.intrinsics,
-                                     inp.cam_to_ego, inp.ego_to_current, inp.frame_times)
+            f, anchor_logits = block(f, anchor_logits, velocity, features, inp.intrinsics, inp.cam_to_ego,
+                                     inp.frame_times)
             ego_motion = None if self.ego_motion_head is None else self.ego_motion_head(
                 f, inp.ego_state, inp.ego_history)
             world = self._assemble(f, anchor_logits, ego_motion)
             worlds.append(world)
-            ground_velocity = self._ground_velocity(world, inp.ego_state)
+            velocity = self._sampling_velocity(world)
         waypoints = self.planning_head(f, inp.ego_state, inp.ego_history)
         return GEMOutput(world=worlds[-1], waypoints=waypoints, ego_motion=ego_motion,
                          intermediate_worlds=tuple(worlds[:-1]), gaussian_features=f,

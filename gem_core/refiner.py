@@ -4,10 +4,13 @@ One `RefinerBlock` updates the Gaussian features f_G [B, Q, D] and anchors (μ_s
 
 (a) adaptive spatio-temporal sampling: each Gaussian emits P points offset around its anchor in space
     and time (offsets from its feature, bounded by ``offset_scale`` m / ``offset_time_scale`` s); each
-    point is moved to every history frame's time with the current ground-relative velocity estimate,
-    taken into that frame's ego frame (inverse ``ego_to_current``), projected into all its cameras and
-    bilinearly sampled from the FPN levels (invalid projections masked, cameras averaged, levels
-    weighted per point); the P·T samples are then mixed SparseBEV-style (`AdaptiveMixing`);
+    point is moved to every history frame's time t_k by the very slicing the splat uses,
+    p_k = (μ_s + Δs) + v (t_k − (μ_t + Δt)) with v the full velocity (ego-induced + α·dynamic), which puts
+    it in the ego frame at t_k, where the world draws it (`GaussianWorld.slice_at`); it is then projected
+    into frame k's cameras (``cam_to_ego`` of that frame) and bilinearly sampled from the FPN levels
+    (invalid projections masked, cameras averaged, levels weighted per point); the P·T samples are then
+    mixed SparseBEV-style (`AdaptiveMixing`). With zero offsets a Gaussian is sampled exactly where the
+    splat renders it at each history frame's time, so sampling and rendering agree by construction;
 (b) global interaction through M learnable latents f_B (induced attention, Set-Transformer ISAB):
     f_Z = MAB(f_B, f_G), f̃_G = MAB(f_G, f_Z), MAB = MHA + residual + LayerNorm + FFN;
 (c) residual anchor rectification (Δμ_s, Δμ_t) = MLP(f̃_G), applied in normalised logit space so that
@@ -59,22 +62,26 @@ def _pixel_to_grid(uv: Tensor, image_size: tuple[int, int]) -> Tensor:
     return (uv + 0.5) * scale - 1.0
 
 
-def project_to_frame(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, ego_to_current: Tensor,
+def project_to_frame(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, ego_to_current: Tensor | None,
                      image_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-    """Project points given in the current ego frame into the N cameras of one history frame.
+    """Project points into the N cameras of one history frame.
 
     Args:
-        points: [B, S, 3] m, current ego frame (already moved to this frame's time).
+        points: [B, S, 3] m: in that frame's ego body (``ego_to_current`` None, as the sampler calls it: the
+            world sliced at the frame's time is there), or in the current ego frame (``ego_to_current``
+            given: they are first taken into the frame's ego body by its inverse).
         intrinsics: [B, N, 3, 3] pixels.
         cam_to_ego: [B, N, 4, 4] camera -> ego of this frame.
-        ego_to_current: [B, 4, 4] ego of this frame -> current ego.
+        ego_to_current: [B, 4, 4] ego of this frame -> current ego, or None (see ``points``).
         image_size: (H, W) pixels.
 
     Returns:
         (grid [B, N, S, 2] in [-1, 1] for grid_sample, valid [B, N, S] bool: in front and inside the image).
     """
-    cam_from_current = invert_transform(cam_to_ego) @ invert_transform(ego_to_current)[:, None]  # [B, N, 4, 4]
-    pts_cam = transform_points(cam_from_current, points[:, None])  # [B, N, S, 3]
+    cam_from_ego = invert_transform(cam_to_ego)  # [B, N, 4, 4]
+    if ego_to_current is not None:
+        cam_from_ego = cam_from_ego @ invert_transform(ego_to_current)[:, None]
+    pts_cam = transform_points(cam_from_ego, points[:, None])  # [B, N, S, 3]
     uv, in_front = project_points(pts_cam, intrinsics)
     h, w = image_size
     inside = (uv[..., 0] > -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < h - 0.5)
@@ -203,24 +210,42 @@ class SpatioTemporalSampler(nn.Module):
         nn.init.zeros_(self.level_weights.bias)
 
     def sampling_points(self, query: Tensor, means: Tensor, t_anchor: Tensor) -> tuple[Tensor, Tensor]:
-        """query [B, Q, D], μ_s [B, Q, 3], μ_t [B, Q] -> (points [B, Q, P, 3] m, times [B, Q, P] s)."""
+        """query [B, Q, D], μ_s [B, Q, 3], μ_t [B, Q] -> (points [B, Q, P, 3] m, times [B, Q, P] s).
+
+        Each point is a spatio-temporal anchor (μ_s + Δs at μ_t + Δt) on the Gaussian's trajectory's frame.
+        """
         b, q, _ = query.shape
         off = torch.tanh(self.offsets(query).reshape(b, q, self.num_points, 4)) * self.offset_bound
         return means[:, :, None] + off[..., :3], t_anchor[:, :, None] + off[..., 3]
 
-    def forward(self, query: Tensor, means: Tensor, t_anchor: Tensor, ground_velocity: Tensor,
+    @staticmethod
+    def points_at_frame(points: Tensor, times: Tensor, velocity: Tensor, frame_time: Tensor) -> Tensor:
+        """The sampling points moved to a frame's time by the splat's slicing, p + v (t_k − t).
+
+        Args:
+            points: [B, Q, P, 3] m; times: [B, Q, P] s (from `sampling_points`).
+            velocity: [B, Q, 3] m/s, the full velocity the world slices with (ego-induced + α·dynamic).
+            frame_time: [B] s, t_k.
+
+        Returns:
+            [B, Q, P, 3] m in the ego frame at t_k (where `GaussianWorld.slice_at(t_k)` puts the Gaussian).
+        """
+        dt = frame_time[:, None, None] - times
+        return points + velocity[:, :, None] * dt[..., None]
+
+    def forward(self, query: Tensor, means: Tensor, t_anchor: Tensor, velocity: Tensor,
                 features: list[FrameFeatures], intrinsics: Tensor, cam_to_ego: Tensor,
-                ego_to_current: Tensor, frame_times: Tensor) -> Tensor:
+                frame_times: Tensor) -> Tensor:
         """Sample the history's image features around each Gaussian and mix them.
 
         Args:
             query: [B, Q, D] Gaussian features (+ positional embedding).
-            means: [B, Q, 3] μ_s, m, current ego frame.
+            means: [B, Q, 3] μ_s, m: the Gaussian's position at t = μ_t, in the ego frame at μ_t.
             t_anchor: [B, Q] μ_t, s.
-            ground_velocity: [B, Q, 3] m/s, motion relative to the ground, current ego axes.
+            velocity: [B, Q, 3] m/s, the full velocity estimate the world slices with (ego-induced scene motion
+                + α·dynamic), ego axes.
             features: T `FrameFeatures` (one per history frame, oldest first).
-            intrinsics: [B, T, N, 3, 3]; cam_to_ego: [B, T, N, 4, 4]; ego_to_current: [B, T, 4, 4];
-            frame_times: [B, T] s.
+            intrinsics: [B, T, N, 3, 3]; cam_to_ego: [B, T, N, 4, 4]; frame_times: [B, T] s.
 
         Returns:
             [B, Q, D] aggregated image evidence.
@@ -231,19 +256,18 @@ class SpatioTemporalSampler(nn.Module):
         lw = torch.softmax(self.level_weights(query).reshape(b, q * p, self.num_levels), dim=-1)
         per_frame = []
         for k, feats in enumerate(features):
-            def sample_frame(points: Tensor, times: Tensor, ground_velocity: Tensor, lw: Tensor,
+            def sample_frame(points: Tensor, times: Tensor, velocity: Tensor, lw: Tensor,
                              k: int = k, feats: FrameFeatures = feats) -> Tensor:
-                dt = frame_times[:, k, None, None] - times                      # [B, Q, P]
-                moved = points + ground_velocity[:, :, None] * dt[..., None]  # current-ego coordinates
+                moved = self.points_at_frame(points, times, velocity, frame_times[:, k])  # ego frame at t_k
                 grid, valid = project_to_frame(moved.reshape(b, q * p, 3), intrinsics[:, k], cam_to_ego[:, k],
-                                               ego_to_current[:, k], feats.image_size)
+                                               None, feats.image_size)
                 return sample_image_features(feats, grid, valid, lw)          # [B, C, Q·P]
 
             if self.checkpointing and torch.is_grad_enabled():
                 # Recompute the [B, N, C, Q·P] per-camera samples in backward instead of storing them.
-                per_frame.append(checkpoint(sample_frame, points, times, ground_velocity, lw, use_reentrant=False))
+                per_frame.append(checkpoint(sample_frame, points, times, velocity, lw, use_reentrant=False))
             else:
-                per_frame.append(sample_frame(points, times, ground_velocity, lw))
+                per_frame.append(sample_frame(points, times, velocity, lw))
         c = per_frame[0].shape[1]
         stacked = torch.stack(per_frame, dim=2).view(b, c, len(features), q, p)
         stacked = stacked.permute(0, 3, 2, 4, 1).reshape(b, q, len(features) * p, c)  # [B, Q, T·P, C]
@@ -299,24 +323,22 @@ class RefinerBlock(nn.Module):
         self.register_buffer("low", low, persistent=False)
         self.register_buffer("high", high, persistent=False)
 
-    def forward(self, f: Tensor, anchor_logits: Tensor, ground_velocity: Tensor, features: list[FrameFeatures],
-                intrinsics: Tensor, cam_to_ego: Tensor, ego_to_current: Tensor,
-                frame_times: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, f: Tensor, anchor_logits: Tensor, velocity: Tensor, features: list[FrameFeatures],
+                intrinsics: Tensor, cam_to_ego: Tensor, frame_times: Tensor) -> tuple[Tensor, Tensor]:
         """Refine features and anchors.
 
         Args:
             f: [B, Q, D] Gaussian features f_G.
             anchor_logits: [B, Q, 4] anchor logits u (see module docstring).
-            ground_velocity: [B, Q, 3] m/s current velocity estimate relative to the ground.
-            features, intrinsics, cam_to_ego, ego_to_current, frame_times: see `SpatioTemporalSampler`.
+            velocity: [B, Q, 3] m/s, the current estimate of the full velocity the world slices with.
+            features, intrinsics, cam_to_ego, frame_times: see `SpatioTemporalSampler`.
 
         Returns:
             (f̃_G [B, Q, D], rectified anchor logits [B, Q, 4]).
         """
         means, t_anchor = anchors_from_logits(anchor_logits, self.low, self.high)
         query = f + self.pos_embed(torch.sigmoid(anchor_logits))
-        evidence = self.sampler(query, means, t_anchor, ground_velocity, features, intrinsics, cam_to_ego,
-                                ego_to_current, frame_times)
+        evidence = self.sampler(query, means, t_anchor, velocity, features, intrinsics, cam_to_ego, frame_times)
         f = self.norm(query + evidence)
         f = self.interaction(f)
         delta = torch.tanh(self.rectify(f)) * self.rectify_scale  # (Δμ_s, Δμ_t) in logit units

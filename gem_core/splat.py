@@ -5,8 +5,16 @@ c_i (class_probs over the 17 non-free classes, renormalised), at every voxel cen
 
     g_i(x)   = exp(−½ (x − μ_i)ᵀ Σ_i⁻¹ (x − μ_i)),   a_i(x) = min(o_i g_i(x), 1 − ε)
     p(x)     = 1 − Π_i (1 − a_i(x))                           occupancy
-    p(c | x) = Σ_i a_i c_ic / Σ_i a_i Σ_c c_ic                  opacity-weighted mixture
+    p(c | x) = Σ_i a_i n_i c_ic / Σ_i a_i n_i                   density-weighted mixture (default)
+    n_i      = 1 / √((2π)³ |Σ_i|)                                 so a_i n_i = o_i N(x; μ_i, Σ_i) where unclamped
     probs[..., c] = p(x) p(c | x) for c < 17,  probs[..., 17] = 1 − p(x)  (free)
+
+The class mixture weights each Gaussian by its opacity times its *normalised* density, as GaussianFormer-2
+(and GEM, which splats GaussianFormer-2 style) does: a large Gaussian spreads its vote over its volume, so it
+cannot out-vote the small ones that a car or a pedestrian needs. ``mixture="opacity"`` keeps the older
+weighting by o·g alone (n_i = 1), as an ablation. The occupancy p(x) is the same for both. Every backend
+implements the mixture by scaling c_i by n_i before aggregation (the kernels already divide by Σ_i a_i Σ_c c_ic),
+so gradients reach the covariance through n_i by autograd.
 
 Each Gaussian only touches the voxels within ``cutoff`` standard deviations (Mahalanobis distance
 d ≤ cutoff; its axis-aligned box has half-extent cutoff·√Σ_aa ≤ cutoff·σ_max). Voxels no Gaussian touches
@@ -40,9 +48,13 @@ from gem_core.gaussians import SlicedGaussians
 from gem_core.kernels.cpu_splat import cpu_splat_extension
 
 __all__ = ["splat_to_voxels", "splat_sparse", "splat_reference", "SparseOccupancy", "voxel_centres", "Backend",
-           "INFERENCE_MIN_OPACITY"]
+           "Mixture", "MIXTURES", "DEFAULT_MIXTURE", "density_normaliser", "INFERENCE_MIN_OPACITY"]
 
 Backend = Literal["auto", "cpp", "torch", "reference"]
+Mixture = Literal["density", "opacity"]
+MIXTURES: tuple[str, ...] = ("density", "opacity")
+DEFAULT_MIXTURE: Mixture = "density"
+_INV_SQRT_2PI_CUBED = (2.0 * math.pi) ** -1.5
 
 OPACITY_EPS = 1e-6          # a_i is clamped to 1 − ε so that log-transmittance stays finite
 _MAX_PAIRS = 1 << 20        # torch path: (Gaussian, voxel) pairs processed per chunk
@@ -74,10 +86,33 @@ def voxel_centres(grid: GridConfig, device: torch.device | str | None = None,
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
 
 
-def _semantic_distribution(class_probs: Tensor) -> Tensor:
-    """c_i: class_probs over the 17 non-free classes, renormalised. [B, Q, 18] -> [B, Q, 17]."""
+def _check_mixture(mixture: str) -> None:
+    if mixture not in MIXTURES:
+        raise ValueError(f"splat mixture must be one of {MIXTURES}, got {mixture!r}")
+
+
+def density_normaliser(covariances: Tensor) -> Tensor:
+    """n_i = 1 / √((2π)³ |Σ_i|), the Gaussian density's normalising factor: [..., 3, 3] -> [...] (1/m³)."""
+    c = covariances
+    det = (c[..., 0, 0] * (c[..., 1, 1] * c[..., 2, 2] - c[..., 1, 2] * c[..., 2, 1])
+           - c[..., 0, 1] * (c[..., 1, 0] * c[..., 2, 2] - c[..., 1, 2] * c[..., 2, 0])
+           + c[..., 0, 2] * (c[..., 1, 0] * c[..., 2, 1] - c[..., 1, 1] * c[..., 2, 0]))
+    return _INV_SQRT_2PI_CUBED * det.clamp_min(1e-30).rsqrt()
+
+
+def _semantic_distribution(class_probs: Tensor, covariances: Tensor | None = None,
+                           mixture: str = DEFAULT_MIXTURE) -> Tensor:
+    """c_i: class_probs over the 17 non-free classes, renormalised, times n_i for the density mixture.
+
+    [B, Q, 18] (covariances [B, Q, 3, 3]) -> [B, Q, 17].
+    """
     sem = class_probs[..., :NUM_SEMANTIC]
-    return sem / sem.sum(-1, keepdim=True).clamp_min(1e-12)
+    c = sem / sem.sum(-1, keepdim=True).clamp_min(1e-12)
+    if mixture == "density":
+        if covariances is None:
+            raise ValueError("the density mixture needs the covariances")
+        c = c * density_normaliser(covariances)[..., None]
+    return c
 
 
 def _symmetric_inverse_6(cov: Tensor) -> Tensor:
@@ -120,13 +155,14 @@ def _all_free(sliced: SlicedGaussians, grid: GridConfig) -> Tensor:
     return out + 0 * (sliced.means.sum() + sliced.opacity.sum())
 
 
-def _kernel_inputs(sliced: SlicedGaussians, cutoff: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _kernel_inputs(sliced: SlicedGaussians, cutoff: float,
+                   mixture: str = DEFAULT_MIXTURE) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Flatten the slices n = b·T + t: means [N, Q, 3], precision [N, Q, 6], opacity [N, Q], c [N, Q, 17], radius."""
     b, t, q = sliced.batch_size, sliced.num_times, sliced.num_gaussians
     n = b * t
     prec = _symmetric_inverse_6(sliced.covariances)
     radius = (cutoff * torch.diagonal(sliced.covariances.detach(), dim1=-2, dim2=-1).sqrt()) * (1 + 1e-6)
-    cls = _semantic_distribution(sliced.class_probs)
+    cls = _semantic_distribution(sliced.class_probs, sliced.covariances, mixture)
 
     def per_slice(x: Tensor) -> Tensor:
         return x[:, None].expand(b, t, *x.shape[1:]).reshape(n, q, x.shape[-1])
@@ -313,12 +349,16 @@ class _TorchLocalSplat(torch.autograd.Function):
 # --------------------------------------------------------------------------------------------------------
 # The slow dense reference
 # --------------------------------------------------------------------------------------------------------
-def splat_reference(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID) -> Tensor:
+def splat_reference(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID,
+                    mixture: Mixture = DEFAULT_MIXTURE) -> Tensor:
     """Plain dense splat: every Gaussian against every voxel, no cut-off. Small grids only.
+
+    Written from the formulas (the density N(x; μ, Σ) by torch.linalg.det), not from the kernels' inputs.
 
     Args:
         sliced: Gaussians at the query times (means [B, T, Q, 3], covariances [B, Q, 3, 3], ...).
         grid: the voxel grid.
+        mixture: "density" (o·N(x; μ, Σ), GaussianFormer-2) or "opacity" (o·g) class weights.
 
     Returns:
         [B, T, X, Y, Z, 18] class probabilities (index 17 = free), summing to 1 over the last dim.
@@ -330,7 +370,11 @@ def splat_reference(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID) -> T
     d2 = torch.einsum("btqvi,bqij,btqvj->btqv", delta, precision, delta)
     a = (sliced.opacity[..., None] * torch.exp(-0.5 * d2)).clamp(max=1 - OPACITY_EPS)      # [B, T, Q, V]
     trans = torch.prod(1 - a, dim=2)                                                       # [B, T, V]
-    cls = _semantic_distribution(sliced.class_probs)                                       # [B, Q, 17]
+    sem = sliced.class_probs[..., :NUM_SEMANTIC]
+    cls = sem / sem.sum(-1, keepdim=True).clamp_min(1e-12)                                # [B, Q, 17]
+    _check_mixture(mixture)
+    if mixture == "density":  # a · (2π)^(-3/2) |Σ|^(-1/2): o·N(x; μ, Σ) where a is not clamped
+        cls = cls * (torch.linalg.det(sliced.covariances) * (2 * math.pi) ** 3).rsqrt()[..., None]
     mix = torch.einsum("btqv,bqc->btvc", a, cls)
     mass = mix.sum(-1, keepdim=True)
     safe = torch.where(mass > 0, mass, torch.ones_like(mass))
@@ -363,12 +407,12 @@ def _use_cpp(sliced: SlicedGaussians, backend: Backend) -> bool:
     return backend == "auto" and on_cpu and cpu_splat_extension() is not None
 
 
-def _contiguous_kernel_inputs(sliced: SlicedGaussians, cutoff: float) -> list[Tensor]:
-    return [x.contiguous() for x in _kernel_inputs(sliced, cutoff)]
+def _contiguous_kernel_inputs(sliced: SlicedGaussians, cutoff: float, mixture: str) -> list[Tensor]:
+    return [x.contiguous() for x in _kernel_inputs(sliced, cutoff, mixture)]
 
 
 def splat_to_voxels(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, cutoff: float = 3.0,
-                    backend: Backend = "auto") -> Tensor:
+                    backend: Backend = "auto", mixture: Mixture = DEFAULT_MIXTURE) -> Tensor:
     """Splat sliced Gaussians into the voxel grid (differentiable w.r.t. every input tensor).
 
     Args:
@@ -378,25 +422,27 @@ def splat_to_voxels(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, cuto
         cutoff: local-aggregation radius in standard deviations (Mahalanobis distance); ``math.inf`` touches
             every voxel. Ignored by the reference backend.
         backend: "auto" (C++ kernel on CPU when it loads, else torch), "cpp", "torch" or "reference".
+        mixture: class weights, "density" (o·N(x; μ, Σ), the default) or "opacity" (o·g, the ablation).
 
     Returns:
         [B, T, X, Y, Z, 18] probabilities summing to 1 over the last dim; index 17 = free = 1 − occupancy.
         Without gradients the C++ backends skip Gaussians with o·w(t) ≤ ``INFERENCE_MIN_OPACITY``.
     """
     use_cpp = _use_cpp(sliced, backend)
+    _check_mixture(mixture)
     _check_inputs(sliced, cutoff)
     if sliced.num_gaussians == 0:
         return _all_free(sliced, grid)
     if backend == "reference":
-        return splat_reference(sliced, grid)
+        return splat_reference(sliced, grid, mixture)
     shape = (sliced.batch_size, sliced.num_times, *grid.shape, NUM_CLASSES)
     if use_cpp and not _needs_grad(sliced):
         ext = cpu_splat_extension()
-        out, _, _ = ext.forward(*_contiguous_kernel_inputs(sliced, cutoff), *_grid_args(grid, cutoff), OPACITY_EPS,
-                                False, INFERENCE_MIN_OPACITY)
+        out, _, _ = ext.forward(*_contiguous_kernel_inputs(sliced, cutoff, mixture), *_grid_args(grid, cutoff),
+                                OPACITY_EPS, False, INFERENCE_MIN_OPACITY)
         return out.reshape(shape)
     fn = _CppSplat if use_cpp else _TorchLocalSplat
-    out = fn.apply(*_kernel_inputs(sliced, cutoff), grid, float(cutoff))
+    out = fn.apply(*_kernel_inputs(sliced, cutoff, mixture), grid, float(cutoff))
     return out.reshape(shape)
 
 
@@ -419,7 +465,7 @@ def _axis_centres(grid: GridConfig, device: torch.device, dtype: torch.dtype) ->
 
 
 def _splat_sparse_cpp(sliced: SlicedGaussians, grid: GridConfig, min_probability: float, allowed: Tensor | None,
-                      cutoff: float, min_alpha: float) -> SparseOccupancy:
+                      cutoff: float, min_alpha: float, mixture: str) -> SparseOccupancy:
     """Inference-only sparse splat by the C++ kernel's two-pass ``sparse_forward`` (no dense grid)."""
     dtype, device = sliced.means.dtype, sliced.means.device
     if sliced.num_gaussians == 0:
@@ -437,13 +483,15 @@ def _splat_sparse_cpp(sliced: SlicedGaussians, grid: GridConfig, min_probability
         _symmetric_inverse_6(sliced.covariances).contiguous(),
         sliced.opacity.reshape(b * t, q).contiguous(), sliced.class_probs.contiguous(), list(grid.origin),
         float(grid.voxel_size), list(grid.shape), float(cutoff), OPACITY_EPS, float(min_probability),
-        INFERENCE_MIN_OPACITY, float(min_alpha), t, mask, *_axis_centres(grid, device, dtype))
+        INFERENCE_MIN_OPACITY, float(min_alpha), t, mask, *_axis_centres(grid, device, dtype),
+        mixture == "density")
     return SparseOccupancy(indices=indices, labels=labels, probability=occupancy, centres=centres)
 
 
 def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_probability: float = 0.5,
                  classes: Sequence[int] | None = None, cutoff: float = 3.0,
-                 backend: Backend = "auto", min_alpha: float = 0.0) -> SparseOccupancy:
+                 backend: Backend = "auto", min_alpha: float = 0.0,
+                 mixture: Mixture = DEFAULT_MIXTURE) -> SparseOccupancy:
     """Occupied voxels only: those with occupancy ≥ ``min_probability`` (and a label in ``classes`` if given).
 
     Without gradients (grad mode off or no input requiring one) and with the C++ backend, this runs the
@@ -461,6 +509,7 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
             min_alpha none). 1/255 is the 3D Gaussian Splatting rasteriser's rule; it changes a voxel's
             occupancy by at most the sum of the left-out contributions. Not differentiable: a ValueError
             when an input needs a gradient.
+        mixture: as for :func:`splat_to_voxels` (it decides the labels, not the occupancy).
 
     Returns:
         SparseOccupancy with indices [N, 5] (b, t, i, j, k) in row-major order, labels [N], probability [N],
@@ -470,15 +519,16 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
         raise ValueError(f"min_probability must be in [0, 1], got {min_probability}")
     if not 0 <= min_alpha < 1:
         raise ValueError(f"min_alpha must be in [0, 1), got {min_alpha}")
+    _check_mixture(mixture)
     allowed = _allowed_classes(classes, sliced.means.device)
     if _use_cpp(sliced, backend) and not _needs_grad(sliced):
         if not cutoff > 0:
             raise ValueError(f"splat cutoff must be positive (in standard deviations), got {cutoff}")
-        return _splat_sparse_cpp(sliced, grid, min_probability, allowed, cutoff, min_alpha)
+        return _splat_sparse_cpp(sliced, grid, min_probability, allowed, cutoff, min_alpha, mixture)
     if min_alpha > 0:
-        probs = _splat_faint_dropped(sliced, grid, cutoff, backend, min_alpha)
+        probs = _splat_faint_dropped(sliced, grid, cutoff, backend, min_alpha, mixture)
     else:
-        probs = splat_to_voxels(sliced, grid, cutoff=cutoff, backend=backend)
+        probs = splat_to_voxels(sliced, grid, cutoff=cutoff, backend=backend, mixture=mixture)
     occupancy = 1 - probs[..., FREE]
     keep = occupancy >= min_probability
     if min_probability == 0:
@@ -492,7 +542,7 @@ def splat_sparse(sliced: SlicedGaussians, grid: GridConfig = OCC3D_GRID, min_pro
 
 
 def _splat_faint_dropped(sliced: SlicedGaussians, grid: GridConfig, cutoff: float, backend: Backend,
-                         min_alpha: float) -> Tensor:
+                         min_alpha: float, mixture: str = DEFAULT_MIXTURE) -> Tensor:
     """Dense probabilities with contributions below ``min_alpha`` left out (torch path; splat_sparse's fallback)."""
     if _needs_grad(sliced):
         raise ValueError("min_alpha > 0 is an inference-only approximation: no input may require a gradient")
@@ -502,5 +552,5 @@ def _splat_faint_dropped(sliced: SlicedGaussians, grid: GridConfig, cutoff: floa
     shape = (sliced.batch_size, sliced.num_times, *grid.shape, NUM_CLASSES)
     if sliced.num_gaussians == 0:
         return _all_free(sliced, grid)
-    out, _, _ = _torch_local_forward(*_kernel_inputs(sliced, cutoff), grid, cutoff, min_alpha)
+    out, _, _ = _torch_local_forward(*_kernel_inputs(sliced, cutoff, mixture), grid, cutoff, min_alpha)
     return out.reshape(shape)

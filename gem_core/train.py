@@ -48,6 +48,7 @@ __all__ = [
     "coarse_grid",
     "coarsening_factor",
     "supervision_targets",
+    "supervised_times",
     "predict_probabilities",
     "compute_loss",
     "warmup_cosine",
@@ -136,24 +137,40 @@ def coarsening_factor(label_grid: GridConfig, model_grid: GridConfig) -> int:
     return factor
 
 
-def supervision_targets(batch, label_grid: GridConfig, model_grid: GridConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Future labels and camera masks on the model's grid.
+def supervision_targets(batch, label_grid: GridConfig, model_grid: GridConfig,
+                        present: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Labels and camera masks on the model's grid: the future times, led by the present when ``present``.
 
     Args:
-        batch: a :class:`gem_core.data.Batch` (future_labels [B, K, X, Y, Z], future_mask alike).
+        batch: a :class:`gem_core.data.Batch` (future_labels [B, K, X, Y, Z], future_mask alike; current_labels
+            and current_mask [B, X, Y, Z]).
+        present: put the keyframe's own labels (t = 0) first.
 
     Returns:
-        (labels [B, K, X', Y', Z'] int64, mask [B, K, X', Y', Z'] bool) on ``model_grid``.
+        (labels [B, K(+1), X', Y', Z'] int64, mask [B, K(+1), X', Y', Z'] bool) on ``model_grid``.
     """
+    labels, mask = batch.future_labels, batch.future_mask
+    if present:
+        labels = torch.cat([batch.current_labels[:, None], labels], dim=1)
+        mask = torch.cat([batch.current_mask[:, None], mask], dim=1)
     factor = coarsening_factor(label_grid, model_grid)
-    labels, mask = coarsen_labels(batch.future_labels, batch.future_mask, factor)
+    labels, mask = coarsen_labels(labels, mask, factor)
     assert mask is not None
     return labels, mask
 
 
+def supervised_times(batch, present: bool = False) -> torch.Tensor:
+    """The times the loss looks at: [B, K] future times, led by 0 (the present) when ``present``."""
+    times = batch.future_times
+    if present:
+        times = torch.cat([torch.zeros_like(times[:, :1]), times], dim=1)
+    return times
+
+
 def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_world: bool = False,
-                          history_grad: bool = True):
-    """Run the network and splat its Gaussian world at the batch's future times.
+                          history_grad: bool = True, times: torch.Tensor | None = None,
+                          all_blocks: bool = False):
+    """Run the network and splat its Gaussian world at the batch's future times (or at ``times``).
 
     Args:
         model: GEM (or a DDP wrapper of it).
@@ -161,9 +178,11 @@ def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_worl
         grid: the grid to splat on.
         static_world: zero every velocity (the "motion off" baseline: primitives static in the ego frame).
         history_grad: False encodes all but the newest frame under ``torch.no_grad`` (see RunOptions).
+        times: [B, T] seconds to splat at; None = ``batch.future_times``.
+        all_blocks: also splat every earlier refiner block's world (deep supervision).
 
     Returns:
-        (probs [B, K, X, Y, Z, 18], output): the splatted class probabilities and the GEMOutput.
+        (probs [B, T, X, Y, Z, 18], output), or with ``all_blocks`` (list of probs, last block's last, output).
     """
     from gem_core.splat import splat_to_voxels
 
@@ -174,11 +193,14 @@ def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_worl
             features = core.encode_history(batch.images[:, :-1])
         features.append(core.encode(batch.images[:, -1]))
     out = model(batch, features=features)
-    world = out.world
-    if static_world:
-        world = without_motion(world)
-    sliced = world.slice_at(batch.future_times)
-    return splat_to_voxels(sliced, grid=grid), out
+    times = batch.future_times if times is None else times
+    worlds = (*out.intermediate_worlds, out.world) if all_blocks else (out.world,)
+    probs = []
+    for world in worlds:
+        if static_world:
+            world = without_motion(world)
+        probs.append(splat_to_voxels(world.slice_at(times), grid=grid))
+    return (probs if all_blocks else probs[0]), out
 
 
 def without_motion(world):
@@ -196,13 +218,26 @@ def compute_loss(model: nn.Module, batch, train_cfg: TrainConfig, model_grid: Gr
                  label_grid: GridConfig, history_grad: bool = True) -> tuple[LossTerms, torch.Tensor, torch.Tensor]:
     """Forward pass and the GEM loss of one batch.
 
+    Supervised at the present (t = 0, ``train_cfg.supervise_present``) and the future times; with
+    ``train_cfg.deep_supervision`` every earlier block's world adds its occupancy loss (CE + Lovász) times
+    ``deep_supervision_weight`` to ``total`` (the reported ce / lovasz terms are the last block's).
+
     Returns:
-        (loss terms, probs [B, K, X, Y, Z, 18], labels [B, K, X, Y, Z] on the model grid).
+        (loss terms, probs [B, T, X, Y, Z, 18] of the last block, labels [B, T, X, Y, Z] on the model grid).
     """
-    probs, out = predict_probabilities(model, batch, model_grid, history_grad=history_grad)
-    labels, mask = supervision_targets(batch, label_grid, model_grid)
-    terms = gem_loss(probs, labels, mask, out.waypoints, batch.future_waypoints, train_cfg)
-    return terms, probs, labels
+    present = train_cfg.supervise_present
+    times = supervised_times(batch, present)
+    deep = train_cfg.deep_supervision and train_cfg.deep_supervision_weight > 0
+    probs_all, out = predict_probabilities(model, batch, model_grid, history_grad=history_grad, times=times,
+                                           all_blocks=deep)
+    probs_all = probs_all if deep else [probs_all]
+    labels, mask = supervision_targets(batch, label_grid, model_grid, present=present)
+    terms = gem_loss(probs_all[-1], labels, mask, out.waypoints, batch.future_waypoints, train_cfg)
+    if deep and len(probs_all) > 1:
+        no_plan = dataclasses.replace(train_cfg, plan_weight=0.0)
+        extra = sum(gem_loss(p, labels, mask, None, None, no_plan).total for p in probs_all[:-1])
+        terms = terms._replace(total=terms.total + train_cfg.deep_supervision_weight * extra)
+    return terms, probs_all[-1], labels
 
 
 def warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -482,7 +517,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--class-weights", metavar="balanced|W0,...,W17",
                    help="weight the CE per class: 'balanced' (inverse sqrt frequency of the training labels, "
                         "see balanced_class_weights) or 18 comma-separated numbers; default unweighted")
+    p.add_argument("--anchor-init", choices=("random", "lidar"),
+                   help="override ModelConfig.anchor_init: 'lidar' starts the anchors at the keyframe's LIDAR_TOP "
+                        "points (mu_t = 0), the paper's LiDAR-init row (presets PAPER_LIDAR / SMALL_LIDAR)")
     p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
+    p.add_argument("--no-present", action="store_true",
+                   help="do not supervise the present (t = 0); default: the present and the future times")
+    p.add_argument("--deep-supervision", action="store_true",
+                   help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",
                    help="train the backbone through the newest frame only (older frames encoded without gradient)")
     p.add_argument("--encoder-precision", choices=("float32", "bfloat16"), default="float32",
@@ -506,7 +548,8 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
     overrides = {}
     for field_name, value in (("num_gaussians", args.num_gaussians), ("embed_dim", args.embed_dim),
                               ("num_blocks", args.num_blocks), ("num_cameras", args.num_cameras),
-                              ("num_history", args.num_history), ("velocity_mode", args.velocity_mode)):
+                              ("num_history", args.num_history), ("velocity_mode", args.velocity_mode),
+                              ("anchor_init", getattr(args, "anchor_init", None))):
         if value is not None:
             overrides[field_name] = value
     if args.image_size is not None:
@@ -521,6 +564,10 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
             train_over[field_name] = value
     if args.no_camera_mask:
         train_over["use_camera_mask"] = False
+    if getattr(args, "no_present", False):
+        train_over["supervise_present"] = False
+    if getattr(args, "deep_supervision", False):
+        train_over["deep_supervision"] = True
     if args.class_weights and args.class_weights != "balanced":
         try:
             train_over["class_weights"] = tuple(float(v) for v in args.class_weights.split(","))

@@ -6,7 +6,8 @@ from dataclasses import fields, replace
 
 import pytest
 
-from gem_core.config import (FULL_4D, GAUSSIANS_6400, GAUSSIANS_12800, OCC3D_GRID, PAPER, PRESETS, SMALL,
+from gem_core.config import (FULL_4D, GAUSSIANS_6400, GAUSSIANS_12800, OCC3D_GRID, PAPER, PAPER_LIDAR, PRESETS, SMALL,
+                             SMALL_LIDAR,
                              UNIFIED_VELOCITY, GridConfig, ModelConfig, TrainConfig)
 
 PAPER_TABLE = {
@@ -38,6 +39,8 @@ TRAIN_TABLE = {
     "lr": 2e-4, "weight_decay": 0.01, "epochs": 20, "batch_size": 1, "warmup_iters": 500, "grad_clip": 35.0,
     "ce_weight": 6.0, "lovasz_weight": 1.0, "plan_weight": 1.0, "use_camera_mask": True, "seed": 0,
     "class_weights": (),  # unweighted CE, as the paper
+    "supervise_present": True,  # the paper supervises every training timestamp, t = 0 included
+    "deep_supervision": False, "deep_supervision_weight": 1.0,
 }
 
 
@@ -61,7 +64,7 @@ def test_preset_differs_from_paper_exactly_as_listed(name: str) -> None:
 def test_presets_registry_is_complete() -> None:
     assert PRESETS == {"PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400,
                        "GAUSSIANS_12800": GAUSSIANS_12800, "UNIFIED_VELOCITY": UNIFIED_VELOCITY,
-                       "FULL_4D": FULL_4D}
+                       "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR, "SMALL_LIDAR": SMALL_LIDAR}
 
 
 def test_train_config_defaults() -> None:

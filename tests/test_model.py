@@ -352,6 +352,7 @@ def test_bad_input_names_the_field(fast_model: GEM) -> None:
         fast_model(short)
 
 
+@pytest.mark.slow
 def test_paper_preset_builds_and_trains_one_step_at_reduced_size() -> None:
     """PAPER architecture (ResNet-50, D 256, 3 blocks, 5 frames) run at 64x176 pixels with Q reduced from
     25,600 to 512, M from 1,280 to 64 and 1 camera instead of 6, to keep this CPU test short."""
@@ -434,3 +435,102 @@ def test_a_data_batch_works_directly(fast_model: GEM) -> None:
         from_batch = fast_model(batch)
         from_input = fast_model(ex)
     torch.testing.assert_close(from_batch.world.logits, from_input.world.logits)
+
+
+def _turning_rig_input(cfg, yaw_rate: float = 0.15, speed: float = 8.0) -> GEMInput:
+    """The example rig on an ego that drives at ``speed`` m/s and turns at ``yaw_rate`` rad/s (exact arc)."""
+    inp = GEMInput.example(cfg, image_size=TINY, speed=speed)
+    poses = []
+    for t in inp.frame_times[0].tolist():
+        yaw = yaw_rate * t
+        # position on the arc, relative to now (t <= 0)
+        x = speed / yaw_rate * math.sin(yaw)
+        y = speed / yaw_rate * (1 - math.cos(yaw))
+        c, s = math.cos(yaw), math.sin(yaw)
+        poses.append(make_transform(torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
+                                    torch.tensor([x, y, 0.0])))
+    inp.ego_to_current = torch.stack(poses)[None]
+    inp.ego_state = torch.tensor([[speed, 0.0, 0.0, 0.0, yaw_rate]])
+    return inp
+
+
+def test_sampling_points_land_where_the_splat_draws_the_gaussian() -> None:
+    """Issue "GEM learns the moving world" #1: with μ_t != 0, a moving object and a moving, turning ego, each
+    history frame samples a Gaussian at the pixel where the splat of the world at that frame's time draws it.
+
+    The splat is run on a fine grid and the occupied voxel's centre projected into the frame's camera; the
+    sampler's zero-offset point must land within a voxel's footprint of it. The old sampler (μ_s taken as the
+    position at t = 0 and moved by the dynamic velocity only, through ``ego_to_current``) misses by metres.
+    """
+    from gem_core.config import GridConfig
+    from gem_core.gaussians import GaussianWorld
+    from gem_core.refiner import SpatioTemporalSampler
+    from gem_core.splat import splat_to_voxels
+
+    cfg = replace(FAST, num_cameras=1, num_points=1)
+    inp = _turning_rig_input(cfg)
+    ego_motion = inp.ego_state[:, [0, 1, 4]]
+    means = torch.tensor([[[15.0, 0.0, 1.0]]])
+    t_anchor = torch.tensor([[1.0]])
+    vel_dyn = torch.tensor([[[2.0, 0.0, 0.0]]])
+    world = GaussianWorld(
+        means=means, t_anchor=t_anchor, vel_ego=ego_induced_velocity(means, ego_motion), vel_dyn=vel_dyn,
+        alpha=torch.ones(1, 1), scales=torch.full((1, 1, 3), 0.3), quats=torch.tensor([[[1.0, 0, 0, 0]]]),
+        sigma_t=torch.full((1, 1), 10.0), opacity=torch.full((1, 1), 0.9), logits=torch.zeros(1, 1, 18))
+    sampler = SpatioTemporalSampler(cfg)
+    with torch.no_grad():
+        sampler.offsets.weight.zero_()
+        sampler.offsets.bias.zero_()
+    query = torch.zeros(1, 1, cfg.embed_dim)
+    with torch.no_grad():
+        points, times = sampler.sampling_points(query, world.means, world.t_anchor)
+    grid_cfg = GridConfig(x_range=(-8.0, 40.0), y_range=(-24.0, 24.0), z_range=(-1.0, 5.4), voxel_size=0.2)
+    cam = inp.cam_to_ego[:, 0, :1]          # the front camera, same on the ego in every frame
+    k = inp.intrinsics[:, 0, :1]
+    old_miss = []
+    for f in range(cfg.num_history):
+        t_k = inp.frame_times[:, f]
+        moved = sampler.points_at_frame(points, times, world.velocity, t_k)       # [1, 1, 1, 3]
+        g_sample, valid = project_to_frame(moved.reshape(1, 1, 3), k, cam, None, TINY)
+        assert bool(valid.all()), f"frame {f}: the sampling point is not in the camera"
+        occ = 1 - splat_to_voxels(world.slice_at(t_k), grid_cfg)[0, 0, ..., 17]
+        idx = torch.nonzero(occ == occ.max())[0]
+        centre = torch.tensor([grid_cfg.x_range[0], grid_cfg.y_range[0], grid_cfg.z_range[0]]) + \
+            (idx.to(torch.float32) + 0.5) * grid_cfg.voxel_size
+        g_drawn, _ = project_to_frame(centre.reshape(1, 1, 3), k, cam, None, TINY)
+        w_px = TINY[1] / 2
+        dist_m = float((moved.reshape(3) - centre).norm())
+        assert dist_m <= grid_cfg.voxel_size, (f, moved, centre)
+        # in pixels: within the footprint of a voxel at that depth (< 2 px here)
+        assert float((g_sample - g_drawn).abs().max()) * w_px < 2.0, (f, g_sample, g_drawn)
+        # the old rule: μ_s + α v_dyn (t_k − μ_t) read as current-ego coordinates, through ego_to_current
+        old = means + vel_dyn * (t_k - t_anchor)[..., None]
+        old_in_frame = transform_points(invert_transform(inp.ego_to_current[:, f]), old)
+        old_miss.append(float((old_in_frame.reshape(3) - moved.reshape(3)).norm()))
+    assert min(old_miss) > 5.0, old_miss  # μ_t = 1 s, ego at 8 m/s: the old sampler was metres off everywhere
+
+
+def test_gem_forward_samples_with_the_worlds_velocity(monkeypatch: pytest.MonkeyPatch) -> None:
+    """GEM passes each block the full slicing velocity: the measured ego motion's scene velocity for the first
+    block, the previous world's v_ego + α·v_dyn after it."""
+    from gem_core import refiner
+
+    torch.manual_seed(0)
+    cfg = replace(FAST, num_cameras=1)
+    model = GEM(cfg).eval()
+    inp = _turning_rig_input(cfg)
+    seen = []
+    original = refiner.SpatioTemporalSampler.forward
+
+    def spy(self, query, means, t_anchor, velocity, *args):  # type: ignore[no-untyped-def]
+        seen.append((means.detach().clone(), velocity.detach().clone()))
+        return original(self, query, means, t_anchor, velocity, *args)
+
+    monkeypatch.setattr(refiner.SpatioTemporalSampler, "forward", spy)
+    with torch.no_grad():
+        out = model(inp)
+    assert len(seen) == cfg.num_blocks
+    means0, vel0 = seen[0]
+    torch.testing.assert_close(vel0, ego_induced_velocity(means0, inp.ego_state[:, [0, 1, 4]]))
+    first = out.intermediate_worlds[0]
+    torch.testing.assert_close(seen[1][1], first.velocity)

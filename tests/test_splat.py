@@ -105,9 +105,10 @@ def test_cutoff_truncates_consistently(backend):
     """With the default 3σ cut-off the two fast paths agree, and differ from the untruncated reference."""
     world = make_world(1, 30, SMALL_GRID, seed=4)
     sliced = world.slice_at(0.5)
+    if cpu_splat_extension() is None:
+        pytest.skip("the C++ kernel is absent: no second fast path to compare with")
     out = splat_to_voxels(sliced, SMALL_GRID, cutoff=3.0, backend=backend)
-    other = splat_to_voxels(sliced, SMALL_GRID, cutoff=3.0, backend="cpp" if backend == "torch" else "torch") \
-        if cpu_splat_extension() is not None else out
+    other = splat_to_voxels(sliced, SMALL_GRID, cutoff=3.0, backend="cpp" if backend == "torch" else "torch")
     assert_close(out, other, rtol=0, atol=1e-10)
     ref = splat_reference(sliced, SMALL_GRID)
     assert 1e-4 < (out - ref).abs().max() < 0.2
@@ -329,32 +330,47 @@ def test_min_alpha_single_gaussian_keeps_exactly_the_bright_voxels():
 
 @needs_cpp
 def test_kernel_releases_the_gil():
-    """A splat lets other Python threads run meanwhile (gem_node's executor and query service must not stall)."""
+    """A splat lets other Python threads run meanwhile (gem_node's executor and query service must not stall).
+
+    No timing: with a 10 s switch interval no thread is made to give the GIL up; the main thread offers it
+    every 100 counts (``time.sleep(0)``), the splatting thread only where C++ releases it (the kernel, and
+    the short torch ops before it, each worth at most a few hundred counts). A kernel that releases the GIL
+    lets the counter run on by tens of thousands during each splat; one that holds it, by almost nothing.
+    """
+    import sys
     import threading
     import time
 
     grid = GridConfig()  # the full 200 x 200 x 16 Occ3D grid: a splat of tens of ms at least
     world = make_world(1, 600, grid, seed=3, dtype=torch.float32, scale_range=(1.0, 2.0))
     sliced = world.slice_at(torch.linspace(0.0, 3.0, 6)[None])
+    counter = [0]
+    deltas: list[int] = []
     done = threading.Event()
-    took: list[float] = []
 
     def splat() -> None:
-        t0 = time.perf_counter()
         with torch.no_grad():
-            splat_sparse(sliced, grid, backend="cpp")
-        took.append(time.perf_counter() - t0)
+            for _ in range(3):
+                before = counter[0]
+                splat_sparse(sliced, grid, backend="cpp")
+                deltas.append(counter[0] - before)
         done.set()
 
-    worker = threading.Thread(target=splat)
-    longest, last = 0.0, time.perf_counter()
-    worker.start()
-    while not done.is_set():          # pure Python: runs only while this thread holds the GIL
-        now = time.perf_counter()
-        longest, last = max(longest, now - last), now
-    worker.join()
-    assert took[0] > 0.04, f"the splat took only {took[0] * 1e3:.0f} ms: too short to tell"
-    assert longest < 0.5 * took[0], f"this thread stalled {longest * 1e3:.0f} ms of a {took[0] * 1e3:.0f} ms splat"
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(10.0)
+    try:
+        worker = threading.Thread(target=splat)
+        worker.start()
+        while not done.is_set():          # pure Python: runs only while this thread holds the GIL
+            counter[0] += 1
+            if counter[0] % 100 == 0:
+                time.sleep(0)
+        worker.join()
+    finally:
+        sys.setswitchinterval(old)
+    print(f"main-thread counts during each splat: {deltas}")
+    assert len(deltas) == 3
+    assert max(deltas) > 20_000, f"the main thread hardly ran during a splat (counter deltas {deltas})"
 
 
 def test_min_alpha_is_inference_only_and_checked():
@@ -500,3 +516,78 @@ def test_sparse_inference_bad_inputs_raise():
             splat_sparse(sliced, SMALL_GRID, cutoff=-1.0, backend="cpp")
         with pytest.raises(ValueError, match="min_probability"):
             splat_sparse(sliced, SMALL_GRID, min_probability=1.5, backend="cpp")
+
+
+# --- the class mixture (GaussianFormer-2: opacity times normalised density) -------------------------------
+def _two_gaussians(dtype=F64) -> SlicedGaussians:
+    """A big Gaussian (σ 1.5 m, class 1) and a small one (σ 0.3 m, class 4) centred on the same voxel."""
+    centre = voxel_centres(SMALL_GRID, dtype=dtype)[5, 4, 2]
+    means = torch.stack([centre, centre + torch.tensor([0.05, 0.0, 0.0], dtype=dtype)])[None, None]
+    cov = torch.stack([torch.eye(3, dtype=dtype) * 1.5 ** 2, torch.eye(3, dtype=dtype) * 0.3 ** 2])[None]
+    probs = torch.full((1, 2, 18), 1e-4, dtype=dtype)
+    probs[0, 0, 1] = probs[0, 1, 4] = 1.0
+    return SlicedGaussians(means=means, covariances=cov, opacity=torch.tensor([[[0.9, 0.6]]], dtype=dtype),
+                           class_probs=probs / probs.sum(-1, keepdim=True), times=torch.zeros(1, 1, dtype=dtype))
+
+
+def test_density_mixture_matches_its_formula_and_lets_small_gaussians_win():
+    """p(c | x) = Σ o_i N(x; μ_i, Σ_i) c_ic / Σ o_i N(x; μ_i, Σ_i), with the 1/√((2π)³|Σ|) factor, by hand; the
+    small Gaussian's class wins at its centre with the density mixture and loses with the opacity one."""
+    sliced = _two_gaussians()
+    probs = splat_reference(sliced, SMALL_GRID)  # the default mixture
+    x = voxel_centres(SMALL_GRID, dtype=F64)[5, 4, 2]
+    dens = []
+    for i in range(2):
+        d = x - sliced.means[0, 0, i]
+        cov = sliced.covariances[0, i]
+        n = math.exp(-0.5 * float(d @ torch.linalg.solve(cov, d))) / math.sqrt((2 * math.pi) ** 3 * float(torch.det(cov)))
+        dens.append(float(sliced.opacity[0, 0, i]) * n)
+    c = sliced.class_probs[0, :, :17] / sliced.class_probs[0, :, :17].sum(-1, keepdim=True)
+    expected = (dens[0] * c[0] + dens[1] * c[1]) / (dens[0] + dens[1])
+    occ = 1 - probs[0, 0, 5, 4, 2, FREE]
+    assert_close(probs[0, 0, 5, 4, 2, :17] / occ, expected, rtol=1e-9, atol=1e-12)
+    assert int(probs[0, 0, 5, 4, 2, :17].argmax()) == 4
+    old = splat_reference(sliced, SMALL_GRID, mixture="opacity")
+    assert int(old[0, 0, 5, 4, 2, :17].argmax()) == 1
+    # the occupancy is the same for both mixtures
+    assert_close(old[..., FREE], probs[..., FREE])
+    with pytest.raises(ValueError, match="mixture"):
+        splat_to_voxels(sliced, SMALL_GRID, mixture="volume")
+
+
+@pytest.mark.parametrize("mixture", ["density", "opacity"])
+@pytest.mark.parametrize("backend", FAST)
+def test_every_backend_implements_both_mixtures(backend, mixture):
+    """Values of the fast paths against the dense reference for each mixture (no cut-off), dense and sparse."""
+    world = make_world(2, 24, SMALL_GRID, seed=11, scale_range=(0.1, 1.5))
+    sliced = world.slice_at(torch.tensor([[0.2, 1.4], [0.6, 2.0]], dtype=F64))
+    ref = splat_reference(sliced, SMALL_GRID, mixture=mixture)
+    out = splat_to_voxels(sliced, SMALL_GRID, cutoff=math.inf, backend=backend, mixture=mixture)
+    assert_close(out, ref, rtol=1e-7, atol=1e-9)
+    other = "opacity" if mixture == "density" else "density"
+    assert (splat_reference(sliced, SMALL_GRID, mixture=other) - ref).abs().max() > 1e-3
+    sparse = splat_sparse(sliced, SMALL_GRID, min_probability=0.2, cutoff=50.0, backend=backend, mixture=mixture)
+    b, t, i, j, k = sparse.indices.unbind(-1)
+    assert_close(sparse.labels, ref[b, t, i, j, k, :17].argmax(-1), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("backend", FAST)
+def test_density_mixture_gradients_match_reference(backend):
+    """Gradients of a loss on the mixture (through n_i = |Σ|^-1/2 into the scales and rotations too)."""
+    base = make_world(1, 6, TINY_GRID, seed=12)
+    names = ("means", "scales", "quats", "opacity", "logits")
+    weights = torch.rand(1, 2, 3, 2, 2, 18, generator=torch.Generator().manual_seed(3), dtype=F64)
+
+    def loss(be: str):
+        params = {n: getattr(base, n).clone().requires_grad_() for n in names}
+        fields = {n: getattr(base, n) for n in base.__dataclass_fields__}
+        fields.update(params)
+        sliced = GaussianWorld(**fields).slice_at(torch.tensor([[0.3, 1.1]], dtype=F64))
+        out = splat_to_voxels(sliced, TINY_GRID, cutoff=math.inf, backend=be)
+        (out * weights).sum().backward()
+        return {n: p.grad for n, p in params.items()}
+
+    fast, ref = loss(backend), loss("reference")
+    for n in names:
+        assert_close(fast[n], ref[n], rtol=1e-6, atol=1e-8, msg=n)
+    assert fast["scales"].abs().max() > 1e-6

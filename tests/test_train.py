@@ -149,6 +149,39 @@ def test_balanced_class_weights_and_cli(synth_root, tmp_path):
         configs_from_args(build_parser().parse_args(["--data", "x", "--class-weights", "heavy"]))
 
 
+def test_short_run_learns_deterministically(synth_root, tmp_path):
+    """The fast tier's learning check: 30 seeded AdamW steps on two samples (512 Gaussians, OVERFIT's CPU-sized
+    inputs) cut the loss and the CE by a wide margin, and a second run from the same seeds retraces the first.
+
+    The bar is half of what this run reaches on an AVX-512 Xeon (loss and CE both fall ~4-6x; see the closing
+    note of issue 15), so that AVX2-only CPUs, whose float rounding differs, pass with room to spare. The
+    overfit to mIoU 0.8 is the slow tier's (``make test-slow``).
+    """
+    from gem_core.train import build_dataset, train
+
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        cfg = replace(OVERFIT, num_gaussians=512)
+        options = _options(synth_root, tmp_path / "a", max_steps=30, samples=2)
+        dataset = build_dataset(options, cfg)
+        tc = TrainConfig(lr=5e-3, warmup_iters=5, seed=0)
+        first = train(cfg, tc, options, dataset=dataset)
+        again = train(cfg, tc, _options(synth_root, tmp_path / "b", max_steps=3, samples=2), dataset=dataset)
+    finally:
+        torch.use_deterministic_algorithms(False)
+    h = first.history
+    loss0, loss1 = h[0]["total"], sum(r["total"] for r in h[-3:]) / 3
+    ce0, ce1 = h[0]["ce"], sum(r["ce"] for r in h[-3:]) / 3
+    print(f"short run: loss {loss0:.3f} -> {loss1:.3f} ({loss0 / loss1:.1f}x), CE {ce0:.3f} -> {ce1:.3f} "
+          f"({ce0 / ce1:.1f}x) in {first.seconds:.1f} s")
+    assert loss0 / loss1 >= 2.0, f"loss fell only {loss0 / loss1:.2f}x ({loss0:.3f} -> {loss1:.3f})"
+    assert ce0 / ce1 >= 2.0, f"CE fell only {ce0 / ce1:.2f}x ({ce0:.3f} -> {ce1:.3f})"
+    # Determinism on one machine: the same seeds give the same first steps (LR schedules differ in length,
+    # so only step 0 -- the untrained loss -- and step 1 are comparable).
+    assert again.history[0]["total"] == pytest.approx(h[0]["total"], rel=1e-5)
+
+
+@pytest.mark.slow
 def test_overfit_handful_of_samples_done_when(synth_root, tmp_path):
     """Issue Done-when: a SMALL-architecture GEM overfits two samples: the loss falls >= 10x and the mIoU on
     those samples reaches 0.8 (Avg of 1 s / 2 s / 3 s, the paper's summary; no step below 0.7).

@@ -25,8 +25,24 @@ def test_bev_orientation_and_top_voxel() -> None:
     assert tuple(sparse[0, 9]) == CLASS_COLORS[car]
 
 
-def test_draw_path_marks_pixels() -> None:
+def test_draw_path_marks_the_waypoints_where_they_are() -> None:
+    """Each waypoint is a green dot at its own pixel (x forward = up, y left = left; 0.2 m per pixel here), the
+    path runs from the ego, the ego box is white, and nothing is drawn behind or beside the path."""
     grid = GridConfig()
     img = np.zeros((400, 400, 3), dtype=np.uint8)
-    draw_path(img, np.array([[2.0, 0.0], [4.0, 0.0], [6.0, 0.5]]), grid, scale=2)
-    assert img[:, :, 1].max() == 255
+    waypoints = np.array([[6.0, 0.0], [12.0, 0.0], [18.0, 4.0]])
+    draw_path(img, waypoints, grid, scale=2)
+    green = (img[:, :, 1] == 255) & (img[:, :, 0] == 0) & (img[:, :, 2] == 0)
+    for x, y in waypoints:
+        row, col = int(round((40.0 - x) / 0.2)), int(round((40.0 - y) / 0.2))
+        assert green[row, col], f"waypoint ({x}, {y}) m is not green at pixel (row {row}, col {col})"
+    # (18, 4): 4 m to the left is left of the image centre column 200, 18 m forward is above the ego
+    assert green[110, 180] and not green[110, 220]
+    # the segment between the first two waypoints, on the centre column
+    assert green[150, 200]
+    # nothing behind the ego or far to the right
+    assert not green[260:, :].any() and not green[:, 260:].any()
+    # the ego box (white, anti-aliased) around the image centre: its right side 0.93 m right, col 200 + 4.6
+    grey = (img.min(-1) > 100) & (img.max(-1) - img.min(-1) < 10)
+    assert grey[192:206, 203:207].any(axis=1).all(), "the ego box's right side is missing"
+    assert not grey[:150].any(), "white pixels far ahead of the ego"

@@ -363,7 +363,7 @@ std::vector<at::Tensor> splat_forward(at::Tensor means, at::Tensor prec, at::Ten
 // gem_core.splat._check_inputs checks, with the same ValueError messages. Per slice g = n·Q + q: precision
 // Σ⁻¹ (6, given per world Gaussian by the caller, the very values the dense path uses, so that d² and with it
 // the cut-off test are identical) and box radius cutoff·√Σ_aa·(1 + 1e-6) (3); per world Gaussian b·Q + q:
-// c renormalised (C).
+// c renormalised (C), times n = 1 / sqrt((2π)³ |Σ|) for the density mixture (gem_core.splat's "density").
 template <typename scalar_t>
 struct SliceInputs {
   std::vector<scalar_t> prec, radius, cls;
@@ -373,7 +373,7 @@ struct SliceInputs {
 template <typename scalar_t>
 SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& cov, const at::Tensor& prec,
                                      const at::Tensor& opac, const at::Tensor& probs, int64_t num_times,
-                                     double cutoff, double min_alpha) {
+                                     double cutoff, double min_alpha, bool density) {
   const int64_t N = means.size(0), Q = means.size(1), B = cov.size(0), C = probs.size(2) - 1;
   const scalar_t* mu = means.data_ptr<scalar_t>();
   const scalar_t* cv = cov.data_ptr<scalar_t>();
@@ -390,7 +390,7 @@ SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& 
                     "SlicedGaussians.class_probs contains non-finite values (NaN or inf)");
   SliceInputs<scalar_t> in;
   const scalar_t* prec_b = prec.data_ptr<scalar_t>();
-  std::vector<double> radius_b(B * Q * 3);
+  std::vector<double> radius_b(B * Q * 3), norm_b(B * Q, 1.0);
   const double grow = cutoff * (1 + 1e-6);
   for (int64_t bq = 0; bq < B * Q; ++bq) {
     const scalar_t* c = cv + 9 * bq;
@@ -401,6 +401,7 @@ SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& 
                       c_ * (static_cast<double>(c[3]) * c[7] - d * c[6]);
     TORCH_CHECK_VALUE(a > 0 && m2 > 0 && m3 > 0,
                       "SlicedGaussians.covariances must be positive definite (zero or negative scales?)");
+    if (density) norm_b[bq] = 1.0 / std::sqrt(std::pow(2.0 * M_PI, 3) * std::max(m3, 1e-30));
     radius_b[3 * bq] = grow * std::sqrt(a);
     radius_b[3 * bq + 1] = grow * std::sqrt(d);
     radius_b[3 * bq + 2] = grow * std::sqrt(f);
@@ -430,7 +431,7 @@ SliceInputs<scalar_t> prepare_slices(const at::Tensor& means, const at::Tensor& 
     double sum = 0;
     for (int64_t cc = 0; cc < C; ++cc) sum += x[cc];
     sum = std::max(sum, 1e-12);
-    for (int64_t cc = 0; cc < C; ++cc) in.cls[C * bq + cc] = static_cast<scalar_t>(x[cc] / sum);
+    for (int64_t cc = 0; cc < C; ++cc) in.cls[C * bq + cc] = static_cast<scalar_t>(x[cc] / sum * norm_b[bq]);
   }
   return in;
 }
@@ -457,7 +458,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
                                              std::vector<double> origin, double vs, std::vector<int64_t> dims,
                                              double cutoff, double eps, double min_occupancy, double min_opacity,
                                              double min_alpha, int64_t num_times, at::Tensor allowed, at::Tensor centre_x,
-                                             at::Tensor centre_y, at::Tensor centre_z) {
+                                             at::Tensor centre_y, at::Tensor centre_z, bool density) {
   TORCH_CHECK(means.dim() == 3 && means.size(2) == 3, "splat kernel: means must be [N, Q, 3]");
   const int64_t N = means.size(0), Q = means.size(1);
   TORCH_CHECK(num_times > 0 && N % num_times == 0, "splat kernel: num_times must divide the number of slices");
@@ -488,7 +489,7 @@ std::vector<at::Tensor> splat_sparse_forward(at::Tensor means, at::Tensor cov, a
 
   AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "gem_splat_sparse_forward", [&] {
     const SliceInputs<scalar_t> in = prepare_slices<scalar_t>(means, cov, prec, opac, probs, num_times, cutoff,
-                                                               min_alpha);
+                                                               min_alpha, density);
     const scalar_t* mu = means.data_ptr<scalar_t>();
     const scalar_t* P = in.prec.data();
     const scalar_t* op = opac.data_ptr<scalar_t>();
