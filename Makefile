@@ -31,7 +31,7 @@ $(VENV)/bin/python:
 # lists the dists that the ROS wheels carry inside them, which pip cannot install on their own), then the
 # wheels' build-farm paths rewritten for CMake.
 $(STAMPS)/deps: requirements.in requirements.lock | $(VENV)/bin/python
-	$(PY) -m pip install -qq --disable-pip-version-check -r requirements.in -c requirements.lock
+	$(PY) -m pip install -qq --disable-pip-version-check --no-compile -r requirements.in -c requirements.lock
 	$(PY) tools/fix_ros_cmake_paths.py $(VPREFIX)
 	@mkdir -p $(STAMPS) && touch $@
 
@@ -49,8 +49,9 @@ $(STAMPS)/build: $(STAMPS)/deps $(MSG_FILES) setup.py setup.cfg package.xml reso
 	echo "$(ROOT)/build/colcon/gem_ros" > $(SITE)/gem_ros_develop.pth
 	@mkdir -p $(STAMPS) && touch $@
 
-# The fused C++/OpenMP splat kernel, compiled once into .build/torch_extensions.
-$(STAMPS)/kernels: $(STAMPS)/build $(KERNEL_SOURCES)
+# The fused C++/OpenMP splat kernel, compiled once into .build/torch_extensions. It needs torch only, so it
+# compiles while colcon builds (make -j2, as `make test` and `make demo` run their set-up).
+$(STAMPS)/kernels: $(STAMPS)/deps $(KERNEL_SOURCES)
 	@if [ -f gem_core/kernels/build.py ]; then $(PY) -m gem_core.kernels.build; fi
 	@mkdir -p $(STAMPS) && touch $@
 
@@ -60,23 +61,26 @@ kernels: $(STAMPS)/kernels
 
 # The sample bag (one synthetic scene, regenerated deterministically; not committed).
 SAMPLE_BAG := bags/sample/synth_sample
-$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels bags/make_sample.py
+$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/build bags/make_sample.py
 	$(PY) -m bags.make_sample --out $(SAMPLE_BAG)
 
 sample: $(SAMPLE_BAG)/metadata.yaml
 
 # The fast tier (what CI runs): no test over 60 s, the whole run within minutes on 2 cores (setup.cfg's addopts
 # leave the slow tier out). test-slow: only the slow tier (long learning runs, PAPER-size passes).
-test: setup sample
+test:
+	$(MAKE) --no-print-directory -j2 setup sample
 	source ./env.sh && python -m pytest -q -p no:cacheprovider --durations=15 $(PYTEST_ARGS) tests
 
-test-slow: setup sample
+test-slow:
+	$(MAKE) --no-print-directory -j2 setup sample
 	source ./env.sh && python -m pytest -q -p no:cacheprovider --durations=15 -m slow $(PYTEST_ARGS) tests
 
 # gem_node + gem-replay of the sample bag + the query service -> pictures and metrics in out/demo/ (~1 min).
 # To refresh the README's pictures after changing the shipped model:
 #   source ./env.sh && python -m gem_ros.demo --out out/demo --publish-images docs/images
-demo: setup sample
+demo:
+	$(MAKE) --no-print-directory -j2 setup sample
 	source ./env.sh && python -m gem_ros.demo --out out/demo
 
 bench: setup

@@ -34,6 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from gem_core.machine import machine_info  # noqa: E402
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype  # noqa: E402
 from gem_core.config import PRESETS, ModelConfig  # noqa: E402
 from gem_core.model import GEM, GEMInput  # noqa: E402
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         for dtype, runtime in [(d, r) for d in dtypes for r in args.runtime or ["eager", "torchscript"]]:
             for row in bench_preset(name, PRESETS[name], device, args.repeats, dtype, args.checkpoint, runtime):
                 if args.json:
-                    print(json.dumps(row), flush=True)
+                    print(json.dumps({**row, **machine_info()}), flush=True)
                 else:
                     print(f"{row['preset']:>16} {row['device']:>6} {row['encoder_dtype']:>8} {row['runtime']:>11} "
                           f"{row['name']:>16}: "

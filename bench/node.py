@@ -33,6 +33,7 @@ import time
 from gem_msgs.srv import QueryOccupancy
 from sensor_msgs.msg import PointCloud2
 
+from gem_core.machine import machine_info
 from gem_ros.harness import GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
 
 NS = 1_000_000_000
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(0)
 
     def report(obj: dict) -> None:
-        print(json.dumps(obj) if args.json else "  ".join(f"{k}={v}" for k, v in obj.items()), flush=True)
+        print(json.dumps({**obj, **machine_info()}) if args.json else "  ".join(f"{k}={v}" for k, v in obj.items()), flush=True)
 
     probe_ms = machine_probe_ms()
     # The looped frames' JPEGs, encoded once before the node starts: a bag replay sends stored bytes, it does

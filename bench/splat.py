@@ -23,6 +23,7 @@ import time
 
 import torch
 
+from gem_core.machine import machine_info
 from gem_core.config import OCC3D_GRID
 from gem_core.gaussians import GaussianWorld
 from gem_core.splat import splat_sparse, splat_to_voxels
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                        "occupied": count, "threads": torch.get_num_threads()}
                 rows.append(row)
                 if args.json:
-                    print(json.dumps(row), flush=True)
+                    print(json.dumps({**row, **machine_info()}), flush=True)
         for q in args.q if "dense" in args.cases else ():
             world = random_world(q, device)
             leaves = world.detach()
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                            "threads": torch.get_num_threads()}
                     rows.append(row)
                     if args.json:
-                        print(json.dumps(row), flush=True)
+                        print(json.dumps({**row, **machine_info()}), flush=True)
     if not args.json:
         print(f"{'measurement':<26}{'device':<8}{'Q':>7}{'t (s)':>11}{'median ms':>11}{'peak MB':>9}{'CPU ms':>9}")
         for r in rows:

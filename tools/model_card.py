@@ -4,9 +4,13 @@
         [--unified runs/small_synth_unified/final.pt] --out models/gem_small_synth.json
 
 Scores (gem-eval, camera mask on) on the held-out ("val") scenes of the training dataset for: the shipped
-model; the same model with motion off; the unified-velocity variant (when given); copy-last-GT. Also scores
-the fixed held-out scene that tests/test_shipped_model.py regenerates with gem-synth, so that the test can
-check the claim. Prints the tables in the layout of the paper's Tables 1 and 2.
+model; the same model with motion off; the unified-velocity variant (when given); copy-last-GT. With
+``--heldout DATA`` also on a gem-synth dataset of a seed never trained on (split all), and checks the
+targets of issue "GEM learns the moving world" there: car IoU at 1 s >= 10 %, dynamic-class mean IoU
+>= 1.5 x copy-last at 2 s and 3 s, mIoU Avg >= 18 %, above motion-off on the dynamic classes at every
+horizon. Every row also reports the present (t = 0, the model's ceiling). Also scores the fixed held-out
+scene that tests/test_shipped_model.py regenerates with gem-synth, so that the test can check the claim.
+Prints the tables in the layout of the paper's Tables 1 and 2.
 """
 
 from __future__ import annotations
@@ -51,7 +55,47 @@ def score(model, data: str, split: str, baseline: str = "none", method: str = ""
         report = evaluate_model(model, dataset, baseline=baseline, method=method)
     out = report.to_dict()
     out["dynamic"] = dynamic_scores(report.occupancy.confusion)
+    out["car_iou_per_step"] = car_iou_per_step(report.occupancy.confusion)
     return out
+
+
+def car_iou_per_step(confusion: torch.Tensor) -> list[float]:
+    """IoU of the car class at each future step (0.5 ... 3.0 s)."""
+    from gem_core.classes import CLASS_INDEX
+    from gem_core.metrics import per_class_iou
+
+    car = CLASS_INDEX["car"]
+    return [float(per_class_iou(confusion[k])[car]) for k in range(confusion.shape[0])]
+
+
+def target_check(rows: dict) -> dict:
+    """The issue's targets on one table (rows 'GEM', 'motion off', 'copy last GT')."""
+    gem, off, last = rows["GEM"], rows["motion off"], rows["copy last GT"]
+    dyn = gem["dynamic"]["miou_per_step"]
+    dyn_off = off["dynamic"]["miou_per_step"]
+    checks = {
+        "car_iou_1s_ge_10pct": gem["car_iou_per_step"][1] >= 0.10,
+        "dynamic_2s_ge_1.5x_copy_last": (gem["dynamic"]["2s"] or 0) >= 1.5 * (last["dynamic"]["2s"] or 0),
+        "dynamic_3s_ge_1.5x_copy_last": (gem["dynamic"]["3s"] or 0) >= 1.5 * (last["dynamic"]["3s"] or 0),
+        "miou_avg_ge_18pct": (gem["occupancy"]["miou"]["avg"] or 0) >= 0.18,
+        "beats_motion_off_dynamic_every_horizon": all(a is not None and b is not None and a > b
+                                                      for a, b in zip(dyn, dyn_off)),
+    }
+    checks["all"] = all(checks.values())
+    return checks
+
+
+def print_rows(rows: dict) -> None:
+    for scores in rows.values():
+        print(format_tables(scores))
+    first = next(iter(rows.values()))
+    print("dynamic classes (" + ", ".join(first["dynamic"]["classes"]) + "), mean IoU %; car IoU %:")
+    for name, scores in rows.items():
+        d = scores["dynamic"]
+        car = scores["car_iou_per_step"]
+        print(f"  {name:<22} " + "   ".join(f"{h[0]} s " + ("   n/a" if d[h] is None else f"{100 * d[h]:6.2f}")
+                                           for h in ("1s", "2s", "3s"))
+              + "   | car " + " ".join(f"{100 * c:5.2f}" for c in car[1::2]))
 
 
 def dynamic_scores(confusion: torch.Tensor) -> dict:
@@ -78,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="JSON file for the card's claims")
     p.add_argument("--stride", type=int, default=1, help="score every N-th held-out sample (default all)")
     p.add_argument("--skip-fixed", action="store_true", help="only the held-out table (keep the fixed-scene claim)")
+    p.add_argument("--heldout", help="a gem-synth dataset of a seed never trained on (scored whole, targets checked)")
+    p.add_argument("--heldout-note", help="how --heldout was made (stored in the card)")
     args = p.parse_args(argv)
     torch.manual_seed(0)
     model, _ = load_model(args.checkpoint, SMALL)
@@ -90,13 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         unified, _ = load_model(args.unified)
         rows["unified velocity"] = score(unified, args.data, "val", method="unified velocity", stride=k)
     rows["copy last GT"] = score(None, args.data, "val", "copy-last", method="copy last GT", stride=k)
-    for scores in rows.values():
-        print(format_tables(scores))
-    print("dynamic classes (" + ", ".join(rows["motion off"]["dynamic"]["classes"]) + "), mean IoU %:")
-    for name, scores in rows.items():
-        d = scores["dynamic"]
-        print(f"  {name:<22} " + "   ".join(f"{h[0]} s " + ("   n/a" if d[h] is None else f"{100 * d[h]:6.2f}")
-                                           for h in ("1s", "2s", "3s")))
+    print_rows(rows)
     model_d, off_d = rows["GEM SMALL (shipped)"]["dynamic"], rows["motion off"]["dynamic"]
     beats = {h: model_d[h] is not None and off_d[h] is not None and model_d[h] > off_d[h] for h in ("2s", "3s")}
     print(f"shipped model beats motion-off on the dynamic classes: 2 s {beats['2s']}, 3 s {beats['3s']}")
@@ -105,6 +145,20 @@ def main(argv: list[str] | None = None) -> int:
     card["heldout_val"] = rows
     card["heldout_val_stride"] = k
     card["beats_motion_off_dynamic"] = beats
+    card["heldout_val_targets"] = target_check({"GEM": rows["GEM SMALL (shipped)"], "motion off": rows["motion off"],
+                                                "copy last GT": rows["copy last GT"]})
+    print(f"targets on the val scenes: {card['heldout_val_targets']}")
+    if args.heldout:
+        seed_rows = {
+            "GEM": score(model, args.heldout, "all", method="GEM SMALL (shipped)"),
+            "motion off": score(model, args.heldout, "all", "motion-off", method="motion off"),
+            "copy last GT": score(None, args.heldout, "all", "copy-last", method="copy last GT"),
+        }
+        print(f"== held-out seed dataset {args.heldout} ==")
+        print_rows(seed_rows)
+        card["heldout_seed"] = {"data": args.heldout_note or args.heldout, "rows": seed_rows,
+                                "targets": target_check(seed_rows)}
+        print(f"targets on the held-out seed: {card['heldout_seed']['targets']}")
     if not args.skip_fixed:
         with tempfile.TemporaryDirectory() as tmp:
             heldout = generate_heldout_scene(Path(tmp) / "heldout")
