@@ -157,7 +157,7 @@ def test_copy_last_baseline_on_a_synth_scene(tmp_path):
     from gem_core.config import SMALL
     from gem_core.data import DatasetConfig, ImageConfig, OccDataset
     from gem_core.data.synth import DEFAULT_VERSION, SynthConfig, generate_dataset
-    from gem_core.evaluate import evaluate_model
+    from gem_core.evaluate import evaluate_model, format_tables
     from gem_core.metrics import confusion_matrix, geometry_iou, mean_iou
 
     root = tmp_path / "synth"
@@ -177,6 +177,11 @@ def test_copy_last_baseline_on_a_synth_scene(tmp_path):
         assert scores["occupancy"]["iou_per_step"][k] == pytest.approx(geometry_iou(conf))
     # the scene moves: copying the present forward is not perfect 3 s ahead
     assert scores["occupancy"]["miou_per_step"][5] < 1.0
+    # ... but it is the present exactly: t = 0 is scored against the keyframe's own labels
+    present_conf = sum(confusion_matrix(s.current_labels, s.current_labels, s.current_mask) for s in (ds[0], ds[1]))
+    assert torch.equal(report.present.confusion[0], present_conf)
+    assert scores["present"]["miou"] == pytest.approx(1.0) and scores["present"]["iou"] == pytest.approx(1.0)
+    assert "present (t = 0)" in format_tables(scores)
     assert main_json_roundtrip(root, tmp_path) == pytest.approx(scores["occupancy"]["miou"]["avg"])
 
 
