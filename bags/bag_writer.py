@@ -7,6 +7,7 @@ a bad input never leaves a bag behind that readers would accept.
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 from types import TracebackType
@@ -15,6 +16,7 @@ from typing import Any, Literal
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
 from bags.messages import serialize
+from gem_core.data.paths import UnsafePathError, safe_component
 from bags.typestore import bag_typestore
 
 STORAGE_PLUGINS: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
@@ -25,7 +27,8 @@ class AtomicBagWriter:
 
     Args:
         out_dir: folder to hold the bag.
-        name: the bag's folder name (``<out_dir>/<name>``).
+        name: the bag's folder name (``<out_dir>/<name>``): one plain file name (a scene name from a dataset is
+            data: ``../x``, ``/x``, ``.`` or ``""`` is refused with ValueError, nothing is created).
         storage: ``"mcap"`` or ``"sqlite3"``.
         overwrite: replace an existing ``<out_dir>/<name>`` (otherwise that is an error).
         compress: zstd chunk compression inside the MCAP file (MCAP only; readers decompress transparently).
@@ -37,6 +40,7 @@ class AtomicBagWriter:
                  overwrite: bool = False, compress: bool = True) -> None:
         if storage not in STORAGE_PLUGINS:
             raise ValueError(f"storage must be one of {sorted(STORAGE_PLUGINS)}, got {storage!r}")
+        safe_component(name, "bag name")  # UnsafePathError (a ValueError) before anything is touched
         self.out_dir = Path(out_dir)
         self.final_path = self.out_dir / name
         self.partial_root = self.out_dir / f".{name}.partial"
@@ -48,9 +52,14 @@ class AtomicBagWriter:
         self.message_counts: dict[str, int] = {}
 
     def __enter__(self) -> AtomicBagWriter:
-        if self.final_path.exists() and not self.overwrite:
-            raise FileExistsError(f"output bag {self.final_path} exists already (pass --overwrite to replace it)")
+        # The folder first, then the checks: a path through a folder that does not exist yet cannot be
+        # checked (``out/../x`` does not "exist" until ``out`` does).
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        out = self.out_dir.resolve()
+        if self.final_path.resolve().parent != out or self.partial_root.resolve().parent != out:
+            raise UnsafePathError(f"output bag {self.final_path} is not directly inside {out}: refused")
+        if os.path.lexists(self.final_path) and not self.overwrite:
+            raise FileExistsError(f"output bag {self.final_path} exists already (pass --overwrite to replace it)")
         if self.partial_root.exists():  # left over by a killed run
             shutil.rmtree(self.partial_root)
         self.partial_root.mkdir()
@@ -86,9 +95,13 @@ class AtomicBagWriter:
         try:
             if exc_type is None and writer is not None:
                 writer.close()
-                if self.final_path.exists():
-                    shutil.rmtree(self.final_path)
-                (self.partial_root / self.final_path.name).rename(self.final_path)
+                new = self.partial_root / self.final_path.name
+                if os.path.lexists(self.final_path):
+                    if not self.overwrite:  # appeared while writing: keep it, and say so
+                        raise FileExistsError(f"output bag {self.final_path} appeared while writing; not replaced")
+                    # Moved aside (into the partial folder, removed below) only once the new bag is complete.
+                    self.final_path.rename(self.partial_root / (self.final_path.name + ".old"))
+                new.rename(self.final_path)
             elif writer is not None:
                 writer.abort()
         finally:

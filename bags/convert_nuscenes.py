@@ -42,6 +42,7 @@ from gem_core.classes import FREE
 from gem_core.config import OCC3D_GRID
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
 from gem_core.data.occ3d import Occ3DFormatError, load_labels, voxel_centres
+from gem_core.data.paths import UnsafePathError, safe_component
 
 CONVERTER_VERSION = "1"
 
@@ -231,8 +232,10 @@ def convert_scene(tables: NuScenesTables, scene_name: str, out_dir: Path, opts: 
 
     Raises:
         ConversionError / NuScenesFormatError: bad input; no bag is left behind.
+        UnsafePathError: the scene name is not a plain folder name (``../x``): nothing is written.
         FileExistsError: the bag exists and ``opts.overwrite`` is false.
     """
+    safe_component(scene_name, f"scene name in {tables.table_dir / 'scene.json'}")  # it names the bag folder
     streams = gather_scene(tables, scene_name)
     events = _camera_events(streams, opts) + _ego_events(streams) + _lidar_events(streams) + _occ3d_events(streams)
     events.sort(key=lambda e: (e[0], e[1]))
@@ -286,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             path = convert_scene(tables, name, args.out, opts)
             print(f"{path}  ({time.perf_counter() - t0:.1f} s)", flush=True)
-    except (ConversionError, NuScenesFormatError, FileExistsError) as exc:
+    except (ConversionError, NuScenesFormatError, UnsafePathError, FileExistsError) as exc:
         print(f"gem-nuscenes-to-bag: error: {exc}", file=sys.stderr)
         return 1
     return 0

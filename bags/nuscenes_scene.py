@@ -18,6 +18,7 @@ from bags.ego_motion import EgoTrack, ego_track
 from bags.topics import CAMERA_CHANNELS, LIDAR_CHANNEL
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
 from gem_core.data.occ3d import label_path
+from gem_core.data.paths import UnsafePathError, path_inside, safe_component
 
 
 @dataclass(frozen=True)
@@ -137,7 +138,7 @@ def gather_scene(tables: NuScenesTables, scene_name: str) -> SceneStreams:
         ego_stamps.append(int(pose["timestamp"]))
         ego_t.append(pose["translation"])
         ego_q.append(pose["rotation"])
-        path = tables.root / sd["filename"]
+        path = tables.sample_data_path(sd["token"])  # checked to stay inside the dataset root
         if not path.is_file():
             raise NuScenesFormatError(f"{sd_table}: sample_data {sd['token']} ({channel}) file {path} does not exist")
         frames.setdefault(channel, []).append(SensorFrame(
@@ -151,7 +152,11 @@ def gather_scene(tables: NuScenesTables, scene_name: str) -> SceneStreams:
     except ValueError as exc:
         raise NuScenesFormatError(f"{_table(tables, 'ego_pose')}: ego poses of scene {scene_name}: {exc}") from exc
 
-    gts_dir = tables.root / "gts" / scene_name
+    try:
+        gts_dir = path_inside(tables.root / "gts", safe_component(scene_name, f"scene name in {_table(tables, 'scene')}"),
+                              what="Occ3D scene folder")
+    except UnsafePathError as exc:
+        raise NuScenesFormatError(str(exc)) from None
     keyframes = []
     for token in sample_tokens:
         sample = tables.get("sample", token)

@@ -147,7 +147,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: not a GEM checkpoint, or unreadable / malformed (the message names the file).
+        ValueError: not a GEM checkpoint, unreadable / malformed, or its weights hold NaN / inf (the
+            message names the file).
     """
     path = Path(path)
     if not path.is_file():
@@ -161,6 +162,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     for key in ("model", "model_config"):
         if key not in raw:
             raise ValueError(f"checkpoint {path} lacks the {key!r} entry")
+    _check_finite_weights(raw["model"], path)
     train_cfg = None
     if raw.get("train_config") is not None:
         train_cfg = _dataclass_from_dict(TrainConfig, raw["train_config"], f"checkpoint {path}: train_config")
@@ -174,6 +176,22 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         step=int(raw.get("step", 0)),
         metrics=dict(raw.get("metrics", {})),
     )
+
+
+def _check_finite_weights(state: Any, path: Path) -> None:
+    """Refuse weights holding NaN or infinity (a diverged training run): such a network answers every input
+    with NaN, so a tool that loads it would start as "ready" and then fail every inference.
+
+    Raises:
+        ValueError: naming the file and the first tensors at fault.
+    """
+    if not isinstance(state, dict):
+        raise ValueError(f"checkpoint {path}: its 'model' entry is not a state dict")
+    bad = [k for k, v in state.items()
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"checkpoint {path} holds non-finite weights (NaN or inf) in {len(bad)} tensor(s), e.g. "
+                         f"{', '.join(bad[:3])}: refused (a diverged training run?)")
 
 
 def load_model(

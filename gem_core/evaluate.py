@@ -34,6 +34,8 @@ import argparse
 import json
 import math
 import sys
+import traceback
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -221,14 +223,24 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
 # --- saved-prediction mode ---------------------------------------------------------------------------
 
 def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file (no pickles); ValueError naming the file for anything else."""
     try:
-        with np.load(path) as data:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as exc:
+        raise ValueError(f"{path} cannot be read: {exc}") from exc
+    if magic != b"PK\x03\x04":  # np.load would take any other file for a pickle or a bare .npy
+        raise ValueError(f"{path} is not an .npz archive (no zip header)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
             missing = [k for k in keys if k not in data.files]
             if missing:
                 raise ValueError(f"{path} lacks key(s) {missing} (has {data.files})")
             return {k: data[k] for k in data.files}
-    except (OSError, EOFError) as exc:
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path} cannot be read as .npz: {exc}") from exc
+    except ValueError as exc:  # numpy: an object array (pickled data) inside the archive
+        raise ValueError(f"{path} cannot be read as .npz: {exc}") from None
 
 
 def load_prediction(folder: Path, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray | None]:
@@ -266,12 +278,22 @@ def load_prediction(folder: Path, grid: GridConfig = OCC3D_GRID) -> tuple[np.nda
         plan_file = folder / "plan.npz"
         if plan_file.is_file():
             waypoints = _load_npz(plan_file, ("waypoints",))["waypoints"]
-    if sem.size and int(sem.max()) > 17:
-        raise ValueError(f"prediction {folder}: semantics holds class {int(sem.max())} > 17")
+    if sem.dtype == np.bool_ or not np.issubdtype(sem.dtype, np.integer):
+        raise ValueError(f"prediction {folder}: semantics must hold integer class indices (uint8), got dtype "
+                         f"{sem.dtype} (a float forecast would be truncated, not scored)")
+    if sem.size and (int(sem.max()) > 17 or int(sem.min()) < 0):
+        raise ValueError(f"prediction {folder}: semantics holds class {int(sem.max()) if int(sem.max()) > 17 else int(sem.min())}"
+                         f" outside 0..17")
     if waypoints is not None:
+        if not np.issubdtype(np.asarray(waypoints).dtype, np.number) or np.asarray(waypoints).dtype == np.bool_:
+            raise ValueError(f"prediction {folder}: waypoints must be numbers, got dtype {np.asarray(waypoints).dtype}")
         waypoints = np.asarray(waypoints, dtype=np.float64)
         if waypoints.ndim != 2 or waypoints.shape[1] < 2 or waypoints.shape[0] != sem.shape[0]:
             raise ValueError(f"prediction {folder}: waypoints must be [K={sem.shape[0]}, 2], got {waypoints.shape}")
+        if not np.isfinite(waypoints).all():
+            raise ValueError(f"prediction {folder}: waypoints hold NaN or inf (rows "
+                             f"{np.flatnonzero(~np.isfinite(waypoints).all(axis=1)).tolist()}): a non-finite plan "
+                             "cannot be scored")
     return sem, waypoints
 
 
@@ -304,7 +326,7 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
     Returns:
         :class:`EvalReport`.
     """
-    from gem_core.data.occ3d import load_labels
+    from gem_core.data.occ3d import label_path, load_labels
 
     pred_root, gt_root = Path(pred_root), Path(gt_root)
     if gt_root.name == "gts" and not (gt_root / "gts").is_dir():
@@ -344,7 +366,7 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
         for k, ft in enumerate(future_tokens):
             if ft is None:
                 continue
-            lab = load_labels(gt_root / "gts" / scene / ft / "labels.npz", grid)
+            lab = load_labels(label_path(gt_root, scene, ft), grid)  # names from annotations.json, checked
             gt_labels[k], valid[k] = lab.semantics, True
             step_mask = torch.from_numpy(lab.mask_camera)
             occ.update(torch.from_numpy(sem[k].astype(np.int64)), torch.from_numpy(lab.semantics.astype(np.int64)),
@@ -383,12 +405,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the scores as JSON to this file ('-' = stdout)")
     p.add_argument("--method", help="name shown in the tables")
     p.add_argument("--progress", action="store_true", help="tqdm bar (model mode)")
+    p.add_argument("--debug", action="store_true", help="on an error, print the traceback (default: one line)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``gem-eval``: 0 on success; a bad input file or argument prints one ``gem-eval: error:`` line naming it
+    and returns 1 (``--debug``: the traceback too)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        return _main(args, parser)
+    except (ValueError, OSError, RuntimeError) as exc:  # bad files, bad checkpoints, torch errors
+        if args.debug:
+            traceback.print_exc()
+        print(f"gem-eval: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     camera_mask = not args.no_camera_mask
     if args.pred or args.gt:
         if not (args.pred and args.gt):

@@ -28,6 +28,7 @@ import os
 import random
 import sys
 import time
+import traceback
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -539,6 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--ddp", action="store_true", help="use a process group even with WORLD_SIZE=1 (smoke tests)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--debug", action="store_true", help="on an error, print the traceback (default: one line)")
     return p
 
 
@@ -577,7 +579,19 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``gem-train``: 0 on success; bad data, configuration or checkpoint prints one ``gem-train: error:`` line
+    and returns 1 (``--debug``: the traceback too)."""
     args = build_parser().parse_args(argv)
+    try:
+        return _main(args)
+    except (ValueError, OSError, RuntimeError) as exc:  # bad files, configs, checkpoints; torch errors
+        if args.debug:
+            traceback.print_exc()
+        print(f"gem-train: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _main(args: argparse.Namespace) -> int:
     model_cfg, train_cfg = configs_from_args(args)
     resume = args.resume
     if resume == "auto":

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from gem_core.data.paths import UnsafePathError, path_inside
+
 CAMERA_CHANNELS: tuple[str, ...] = (
     "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
 )
@@ -176,8 +178,17 @@ class NuScenesTables:
         raise KeyError(f"scene {name!r} is not in {self.table_dir / 'scene.json'}")
 
     def sample_data_path(self, sd_token: str) -> Path:
-        """Absolute path of a sample_data record's file."""
-        return self.root / self.get("sample_data", sd_token)["filename"]
+        """Path of a sample_data record's file (under the dataset root).
+
+        Raises:
+            NuScenesFormatError: its ``filename`` would lead outside the dataset root.
+        """
+        filename = self.get("sample_data", sd_token)["filename"]
+        try:
+            return path_inside(self.root, filename,
+                               what=f"{self.table_dir / 'sample_data.json'}: sample_data {sd_token} filename")
+        except UnsafePathError as exc:
+            raise NuScenesFormatError(str(exc)) from None
 
     def ego_pose_matrix(self, sd_token: str) -> np.ndarray:
         """[4, 4] float64 ego body -> global at a sample_data's timestamp."""

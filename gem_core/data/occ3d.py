@@ -20,6 +20,7 @@ import numpy as np
 
 from gem_core.classes import FREE, NUM_CLASSES
 from gem_core.config import OCC3D_GRID, GridConfig
+from gem_core.data.paths import path_inside, safe_component
 
 LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
 
@@ -44,8 +45,14 @@ class Occ3DLabels:
 
 
 def label_path(root: str | Path, scene_name: str, sample_token: str) -> Path:
-    """``<root>/gts/<scene_name>/<sample_token>/labels.npz``."""
-    return Path(root) / "gts" / scene_name / sample_token / "labels.npz"
+    """``<root>/gts/<scene_name>/<sample_token>/labels.npz``.
+
+    Raises:
+        UnsafePathError: the scene name or token would lead outside ``<root>/gts`` (gem_core.data.paths).
+    """
+    return path_inside(Path(root) / "gts", safe_component(scene_name, "Occ3D scene name"),
+                       safe_component(sample_token, "Occ3D sample token"), "labels.npz",
+                       what="Occ3D label path of scene/token")
 
 
 def load_labels(path: str | Path, grid: GridConfig = OCC3D_GRID) -> Occ3DLabels:
