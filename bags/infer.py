@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import warnings
 from collections import Counter
@@ -35,11 +36,11 @@ from rosbags.highlevel import AnyReader
 from tqdm import tqdm
 
 from bags import messages as m
+from bags.bag_reader import bag_messages, deserialize, open_bag
 from bags.bag_writer import AtomicBagWriter
 from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
                          ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
                          occupancy_topic, raw_image_topic)
-from bags.typestore import bag_typestore
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
 from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
@@ -112,12 +113,14 @@ def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tup
     return sem, mask
 
 
-def read_context(reader: AnyReader) -> BagContext:
+def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
     """First pass over the small topics.
 
     Raises:
         BagInputError: no /tf_static entry or CameraInfo for a camera, or no /odom.
+        BagReadError: the bag is truncated or corrupt.
     """
+    bag = bag if bag is not None else Path(str(reader.paths[0]))
     topics = {c.topic: c for c in reader.connections}
     wanted = [topics[t] for t in [TF_STATIC_TOPIC, ODOM_TOPIC, OCC3D_GT_TOPIC] + [camera_info_topic(c)
                                                                                for c in CAMERA_CHANNELS]
@@ -125,8 +128,10 @@ def read_context(reader: AnyReader) -> BagContext:
     cam_to_ego: dict[str, np.ndarray] = {}
     intrinsics: dict[str, np.ndarray] = {}
     stamps, poses, twists, gt = [], [], [], {}
-    for conn, ts, raw in reader.messages(connections=wanted):
-        msg = reader.deserialize(raw, conn.msgtype)
+    if not wanted:
+        raise BagInputError(f"bag {bag} has none of {TF_STATIC_TOPIC}, {ODOM_TOPIC}, the CameraInfo topics")
+    for conn, ts, raw in bag_messages(reader, wanted, bag):
+        msg = deserialize(reader, raw, conn.msgtype, bag)
         if conn.topic == TF_STATIC_TOPIC:
             for tf in msg.transforms:
                 if tf.header.frame_id == BASE_FRAME:
@@ -334,8 +339,9 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
     plan_metrics = PlanningMetrics(cfg.num_waypoints)
     scored = 0
     count = 0
-    with AnyReader([bag], default_typestore=bag_typestore()) as reader:
-        ctx = read_context(reader)
+    reader = open_bag(bag)
+    with contextlib.closing(reader):
+        ctx = read_context(reader, bag)
         cams = image_topics(reader)
         camera_index = {topic: CAMERA_CHANNELS.index(ch) for topic, ch in cams.items()}
         feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near)
@@ -345,9 +351,9 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
         with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
             writer.set_custom_data("gem.source_bag", str(bag))
             total = sum(c.msgcount for c in conns)
-            for conn, _, raw in tqdm(reader.messages(connections=conns), total=total, unit="msg",
+            for conn, _, raw in tqdm(bag_messages(reader, conns, bag), total=total, unit="msg",
                                       disable=not opts.progress, desc=bag.name):
-                msg = reader.deserialize(raw, conn.msgtype)
+                msg = deserialize(reader, raw, conn.msgtype, bag)
                 frames = feed.add(camera_index[conn.topic], m.stamp_to_ns(msg.header.stamp), msg)
                 if frames is None:
                     continue

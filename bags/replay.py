@@ -34,10 +34,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
-from rosbags.highlevel import AnyReader
 
 from bags.topics import CLOCK_TOPIC, COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, POINTCLOUD2_TYPE, TF_STATIC_TOPIC
-from bags.typestore import bag_typestore
+from bags.bag_reader import bag_messages, open_bag
+from bags.typestore import is_known_msgtype
 
 SENSOR_TYPES = frozenset({COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, POINTCLOUD2_TYPE})
 LATCHED_TOPICS = frozenset({TF_STATIC_TOPIC})
@@ -55,11 +55,18 @@ def topic_qos(topic: str, msgtype: str, force_reliable: bool = False) -> QoSProf
 
 
 def message_class(msgtype: str) -> type:
-    """The rclpy message class of ``"pkg/msg/Name"`` (imports ``pkg.msg``).
+    """The rclpy message class of ``"pkg/msg/Name"`` (imports ``pkg.msg``), for known types only.
+
+    The type comes from the bag: only a message of the typestore (ROS 2 Jazzy + gem_msgs,
+    :func:`bags.typestore.is_known_msgtype`) is imported; any other name is refused before an import.
 
     Raises:
-        ImportError: the package's Python interface is not installed (message names the type).
+        ImportError: the type is not a known message type, or its Python interface is not installed (the
+            message names the type).
     """
+    if not is_known_msgtype(msgtype):
+        raise ImportError(f"cannot publish {msgtype!r}: not a message type of ROS 2 Jazzy or gem_msgs (only those "
+                          "are imported)")
     pkg, kind, name = msgtype.split("/")
     try:
         return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
@@ -110,15 +117,15 @@ class BagPlayer:
         opts: the replay options.
 
     Raises:
-        ValueError: a requested topic is not in the bag.
+        ValueError: a requested topic is not in the bag, or no topic of it can be played.
+        BagReadError: the bag is truncated or corrupt (also later, from :meth:`play`).
     """
 
     def __init__(self, node: Node, bag: Path, opts: ReplayOptions) -> None:
         self.node = node
         self.bag = bag
         self.opts = opts
-        self.reader = AnyReader([bag], default_typestore=bag_typestore())
-        self.reader.open()
+        self.reader = open_bag(bag)
         known = {c.topic for c in self.reader.connections}
         missing = [t for t in opts.topics if t not in known]
         if missing:
@@ -140,6 +147,10 @@ class BagPlayer:
             self.publishers[c.topic] = node.create_publisher(cls, c.topic,
                                                              topic_qos(c.topic, c.msgtype, opts.force_reliable))
         self.connections = [c for c in wanted if c.topic in self.publishers]
+        if not self.connections:
+            self.reader.close()
+            raise ValueError(f"nothing to play in bag {bag}: every topic was skipped ("
+                             + "; ".join(f"{t}: {why}" for t, why in sorted(self.skipped.items())) + ")")
         self.clock_pub = None
         if opts.clock:
             from rosgraph_msgs.msg import Clock
@@ -153,7 +164,7 @@ class BagPlayer:
         self.reader.close()
 
     def _messages(self) -> Iterator[tuple[str, int, bytes]]:
-        for conn, ts, raw in self.reader.messages(connections=self.connections):
+        for conn, ts, raw in bag_messages(self.reader, self.connections, self.bag):
             if ts < self.start_ns and conn.topic not in LATCHED_TOPICS:
                 continue
             yield conn.topic, ts, bytes(raw)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -43,6 +44,18 @@ def find_msg_file(name: str) -> Path:
         f"gem_msgs/msg/{name}.msg not found; searched {', '.join(str(d) for d in searched)}")
 
 
+_MSGTYPE = re.compile(r"[A-Za-z][A-Za-z0-9_]*/msg/[A-Za-z][A-Za-z0-9_]*")
+
+
+def is_known_msgtype(msgtype: str) -> bool:
+    """Whether ``msgtype`` ("pkg/msg/Name") is a message of ROS 2 Jazzy's typestore or of gem_msgs.
+
+    A bag names its connections' types itself; only such known types may become Python imports (a bag
+    must not make a tool import an arbitrary installed module).
+    """
+    return isinstance(msgtype, str) and _MSGTYPE.fullmatch(msgtype) is not None and msgtype in bag_typestore().fielddefs
+
+
 @functools.lru_cache(maxsize=1)
 def bag_typestore() -> Typestore:
     """ROS 2 Jazzy typestore with ``gem_msgs/msg/*`` registered (cached; treat as read-only)."""
@@ -55,4 +68,4 @@ def bag_typestore() -> Typestore:
     return store
 
 
-__all__ = ["bag_typestore", "find_msg_file", "gem_msg_dirs", "GEM_MSGS_PACKAGE", "GEM_MSG_NAMES"]
+__all__ = ["bag_typestore", "is_known_msgtype", "find_msg_file", "gem_msg_dirs", "GEM_MSGS_PACKAGE", "GEM_MSG_NAMES"]
