@@ -692,7 +692,8 @@ def run(args: argparse.Namespace) -> dict:
     procs = Processes(log_dir)
     rec: Recorder | None = None
     try:
-        node_args = ["-p", f"num_threads:={args.threads}"]
+        # The demo queries the latest world after the bag has ended, on purpose: allow that world's age.
+        node_args = ["-p", f"num_threads:={args.threads}", "-p", "max_world_age:=600.0"]
         if args.checkpoint:  # else the node finds the shipped model itself (its default)
             node_args += ["-p", f"checkpoint:={checkpoint.resolve()}"]
         procs.start("gem_node", [sys.executable, "-m", "gem_ros.node", "--ros-args", *node_args], env)

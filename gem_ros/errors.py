@@ -20,6 +20,7 @@ class RejectReason(enum.Enum):
     OUT_OF_ORDER = "out_of_order"
     TIME_JUMP_BACK = "time_jump_back"
     ODOM_NON_FINITE = "odom_non_finite"
+    ODOM_IMPLAUSIBLE = "odom_implausible"
     NO_ODOMETRY = "no_odometry"
     UNSYNCHRONISED = "unsynchronised"
     INFERENCE_BUSY = "inference_busy"

@@ -52,6 +52,7 @@ from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
 from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix,
                             is_shipped_config, model_config, output_grid)
+from gem_ros.odometry_gate import OdometryGate, OdometryLimits
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
@@ -290,6 +291,10 @@ class GemNode(Node):
         self.poses = PoseBuffer(span_s=max(5.0, 2 * self.p.history_length))
         self.history = FrameHistory(self.p.history_length, self.cfg.frame_dt, self.cfg.num_history,
                                     self.p.history_tolerance)
+        self.odom_gate = OdometryGate(OdometryLimits(self.p.odom_max_position, self.p.odom_max_speed,
+                                                     self.p.odom_max_yaw_rate, self.p.odom_relocalise_after))
+        self.last_synced_wall: float | None = None    # monotonic time the last synchronised frame completed
+        self.forecast_ready_wall: float | None = None  # monotonic time the kept world's newest frame completed
         self.pending: list[SyncedFrame] = []      # synchronised frames waiting for odometry
         self.last_kept_ns: int | None = None
         self.newest_seen_ns: int | None = None
@@ -364,16 +369,21 @@ class GemNode(Node):
             self.resets += 1
             self.get_logger().warning(
                 f"time jumped back from {self.newest_seen_ns / NS:.3f} s to {stamp_ns / NS:.3f} s: history reset")
-            self.sync.reset()
-            self.poses.reset()
-            self.history.reset()
-            self.pending.clear()
-            self.frame_ready_wall.clear()
-            self.last_kept_ns = None
-            self._last_inferred_ns = None
+            self._reset_pipeline()
             self.newest_seen_ns = stamp_ns
         elif self.newest_seen_ns is None or stamp_ns > self.newest_seen_ns:
             self.newest_seen_ns = stamp_ns
+
+    def _reset_pipeline(self) -> None:
+        """Forget every frame, pose and queued message (a time jump, a relocalisation). Lock held."""
+        self.sync.reset()
+        self.poses.reset()
+        self.odom_gate.reset()
+        self.history.reset()
+        self.pending.clear()
+        self.frame_ready_wall.clear()
+        self.last_kept_ns = None
+        self._last_inferred_ns = None
 
     # --- input callbacks -----------------------------------------------------------------------------
     def _on_camera_info(self, cam: int, msg: CameraInfo) -> None:
@@ -410,7 +420,8 @@ class GemNode(Node):
                 return
             if frame is None:
                 return
-            self.frame_ready_wall[frame.stamp_ns] = time.monotonic()
+            self.last_synced_wall = time.monotonic()
+            self.frame_ready_wall[frame.stamp_ns] = self.last_synced_wall
             self.pending.append(frame)
             posed = self._resolve_pending()
         for f in posed:
@@ -425,11 +436,23 @@ class GemNode(Node):
                 self._reject(exc)
                 return
             self._check_time(stamp_ns)
+            try:  # physically implausible jumps are dropped; one that persists resets the history
+                relocalised = self.odom_gate.check(stamp_ns, pose)
+            except InputRejected as exc:
+                self._reject(exc)
+                return
+            if relocalised:
+                self.resets += 1
+                self.get_logger().warning(
+                    f"odometry jumped and stayed there for odom_relocalise_after = {self.p.odom_relocalise_after} s "
+                    f"(relocalisation {self.odom_gate.relocalisations}): history reset, the new poses are used")
+                self._reset_pipeline()
             try:
                 self.poses.add(stamp_ns, pose)
             except InputRejected as exc:
                 self._reject(exc)
                 return
+            self.odom_gate.accept(stamp_ns, pose)
             posed = self._resolve_pending()
         for f in posed:
             self._keep(f)
@@ -618,6 +641,7 @@ class GemNode(Node):
         stages["refine"] = time.monotonic() - t0
         with self.lock:
             self.forecast = forecast
+            self.forecast_ready_wall = ready_wall
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
         stages["splat"] = stages["publish"] = 0.0
@@ -669,6 +693,10 @@ class GemNode(Node):
             response.message = "no world yet: no forecast has been made (waiting for synchronised camera frames " \
                                "and odometry)"
             return response
+        stale_world = self._stale_world()
+        if stale_world:
+            response.message = stale_world
+            return response
         if request.use_absolute_stamp:
             t = (conv.stamp_to_ns(request.stamp) - forecast.observation_ns) / NS
         else:
@@ -708,6 +736,52 @@ class GemNode(Node):
         response.message = ""
         return response
 
+    # --- freshness -------------------------------------------------------------------------------------
+    def world_age(self) -> float | None:
+        """s (wall clock) since the kept world's newest frame was complete; None before the first forecast."""
+        ready = self.forecast_ready_wall
+        return None if ready is None else time.monotonic() - ready
+
+    def _no_frame_reason(self) -> str:
+        """Why no new forecast is being made, as far as the inputs tell (stale or unsynchronised cameras)."""
+        with self.lock:
+            stale = self.stale_cameras()
+            out_of_sync = self.sync.out_of_sync()
+        if stale:
+            return f"stale cameras {', '.join(stale)}"
+        if out_of_sync:
+            return "cameras out of sync: " + ", ".join(
+                f"{self.camera_names[c]} {off / 1e6:+.0f} ms" for c, off in out_of_sync.items())
+        return "no new synchronised keyframe with odometry"
+
+    def _stale_world(self) -> str:
+        """The refusal of a query on a world older than max_world_age ("" when it is fresh enough)."""
+        age = self.world_age()
+        if age is None or age <= self.p.max_world_age:
+            return ""
+        return (f"the kept world is {age:.1f} s old (max_world_age {self.p.max_world_age:g} s): "
+                f"{self._no_frame_reason()}")
+
+    def _freshness_status(self) -> DiagnosticStatus:
+        """ERROR while the world is older than max_world_age (queries are refused), WARN when the last
+        inference's outputs came later than max_output_latency after its frame, else OK."""
+        age = self.world_age()
+        with self.lock:
+            lat = self.latencies[-1] if self.latencies else None
+        level, message = DiagnosticStatus.OK, "fresh"
+        if age is None:
+            message = "no world yet"
+        elif age > self.p.max_world_age:
+            level, message = DiagnosticStatus.ERROR, self._stale_world()
+        elif lat is not None and lat > self.p.max_output_latency:
+            level, message = DiagnosticStatus.WARN, (f"output latency {lat * 1e3:.0f} ms > max_output_latency "
+                                                     f"{self.p.max_output_latency * 1e3:.0f} ms")
+        values = {"world_age_s": "" if age is None else f"{age:.3f}", "max_world_age_s": f"{self.p.max_world_age:g}",
+                  "last_latency_ms": "" if lat is None else f"{lat * 1e3:.1f}",
+                  "max_output_latency_ms": f"{self.p.max_output_latency * 1e3:.0f}"}
+        return DiagnosticStatus(level=level, name="gem_node: output freshness", message=message,
+                                hardware_id="gem_node", values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
     # --- diagnostics -----------------------------------------------------------------------------------
     def stale_cameras(self) -> list[str]:
         """Cameras without a message for ``camera_timeout`` seconds (wall clock)."""
@@ -724,6 +798,13 @@ class GemNode(Node):
             stale = self.stale_cameras()
             rejected = dict(self.rejected)
             by_camera = dict(self.rejected_by_camera)
+            # the synchroniser's drops, per camera (messages never used in a frame) and which cameras are off
+            for cam, count in self.sync.unsynchronised.items():
+                by_camera[(cam, RejectReason.UNSYNCHRONISED)] = count
+            rejected[RejectReason.UNSYNCHRONISED] = sum(self.sync.unsynchronised.values())
+            out_of_sync = self.sync.out_of_sync()
+            offsets = list(self.sync.offset_ns)
+            since_sync = time.monotonic() - (self.last_synced_wall or self.started)
             lat = list(self.latencies)
             values = {
                 "inferences": str(self.inferences),
@@ -739,12 +820,19 @@ class GemNode(Node):
                 "network_runtime": self.runner.runtime,
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
+                "odom_relocalisations": str(self.odom_gate.relocalisations),
+                "seconds_since_synchronised_frame": f"{since_sync:.1f}",
             }
         for reason in RejectReason:
             values[f"rejected.{reason.value}"] = str(rejected.get(reason, 0))
         level, message = DiagnosticStatus.OK, "running"
         if stale:
             level, message = DiagnosticStatus.WARN, f"no inference possible: stale cameras {', '.join(stale)}"
+        elif out_of_sync and since_sync > self.p.camera_timeout:
+            level, message = DiagnosticStatus.WARN, (
+                f"no synchronised frame for {since_sync:.1f} s: " + ", ".join(
+                    f"{self.camera_names[c]} stamps {off / 1e6:+.0f} ms off the others" for c, off in out_of_sync.items())
+                + f" (sync_tolerance {self.p.sync_tolerance * 1e3:.0f} ms)")
         elif sum(rejected.values()):
             level, message = DiagnosticStatus.WARN, "some inputs rejected: " + ", ".join(
                 f"{r.value}={c}" for r, c in rejected.items() if c)
@@ -753,12 +841,18 @@ class GemNode(Node):
         for cam, name in enumerate(self.camera_names):
             cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}
             is_stale = name in stale
+            off = out_of_sync.get(cam)
+            message = ("stale: no messages" if is_stale else
+                       f"out of sync: stamps {off / 1e6:+.0f} ms from the others (sync_tolerance "
+                       f"{self.p.sync_tolerance * 1e3:.0f} ms)" if off is not None else
+                       "rejected inputs" if cam_counts else "ok")
             statuses.append(DiagnosticStatus(
-                level=DiagnosticStatus.WARN if (is_stale or cam_counts) else DiagnosticStatus.OK,
-                name=f"gem_node: camera {name}", hardware_id=name,
-                message="stale: no messages" if is_stale else ("rejected inputs" if cam_counts else "ok"),
+                level=DiagnosticStatus.WARN if (is_stale or cam_counts or off is not None) else DiagnosticStatus.OK,
+                name=f"gem_node: camera {name}", hardware_id=name, message=message,
                 values=[KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in cam_counts.items()]
-                + [KeyValue(key="stale", value=str(is_stale).lower())]))
+                + [KeyValue(key="stale", value=str(is_stale).lower()),
+                   KeyValue(key="sync_offset_ms", value="" if offsets[cam] is None else f"{offsets[cam] / 1e6:+.1f}")]))
+        statuses.append(self._freshness_status())
         self.diag_pub.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()), status=statuses))
 
     # --- shutdown --------------------------------------------------------------------------------------

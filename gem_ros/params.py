@@ -66,6 +66,14 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                                       "(sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8)."),
     "odom_topic": ("/odom", "nav_msgs/Odometry topic: pose of base_frame in the odom frame."),
     "odom_tolerance": (0.25, "s: the odometry sample nearest to a frame's stamp must be at most this far away."),
+    "odom_max_position": (1.0e6, "m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible)."),
+    "odom_max_speed": (70.0, "m/s: odometry implying a faster motion since the last accepted pose is rejected "
+                             "(odom_implausible; a jump, not a drive)."),
+    "odom_max_yaw_rate": (3.0, "rad/s: odometry implying a faster turn since the last accepted pose is rejected "
+                               "(odom_implausible)."),
+    "odom_relocalise_after": (1.0, "s: rejected odometry that stays consistent with itself this long is a "
+                                   "relocalisation: the history is reset and the new poses are used (no forecast "
+                                   "mixes poses from both sides of the jump)."),
     "checkpoint": ("", "GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt "
                        "when it exists and the configuration is preset SMALL without overrides, else a randomly "
                        "initialised model (outputs are meaningless; a warning is logged)."),
@@ -127,6 +135,11 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "query_timeout": (5.0, "s a ~/query_occupancy call waits for the compute thread (which answers between the "
                            "steps of an inference) before it fails with a message saying so."),
     "camera_timeout": (1.0, "s (wall clock) without a message before a camera is reported stale."),
+    "max_world_age": (5.0, "s (wall clock) since the kept world's newest frame was complete after which "
+                           "~/query_occupancy answers success = false with the age (cameras stale or "
+                           "unsynchronised, inference stuck) and /diagnostics reports ERROR."),
+    "max_output_latency": (1.0, "s: /diagnostics warns when an inference's outputs came later than this after "
+                                "its frame was complete."),
     "time_jump_threshold": (1.0, "s: a stamp this far behind the newest one seen is a time jump backwards "
                                  "(e.g. a bag loop): the history is reset."),
     "diagnostics_period": (1.0, "s between /diagnostics messages."),
@@ -144,6 +157,10 @@ class NodeParams:
     image_transport: str
     odom_topic: str
     odom_tolerance: float
+    odom_max_position: float
+    odom_max_speed: float
+    odom_max_yaw_rate: float
+    odom_relocalise_after: float
     checkpoint: str
     preset: str
     model_num_gaussians: int
@@ -173,8 +190,40 @@ class NodeParams:
     lazy_publishing: bool
     query_timeout: float
     camera_timeout: float
+    max_world_age: float
+    max_output_latency: float
     time_jump_threshold: float
     diagnostics_period: float
+
+
+def camera_topics_for_transport(topics: list[str], transport: str) -> list[str]:
+    """The image topics to subscribe to for ``image_transport`` (image_transport's naming: the raw image on
+    ``<base>``, the compressed one on ``<base>/compressed``).
+
+    The default topics are the compressed ones; with ``image_transport: raw`` and the default topics the node
+    subscribes to ``/<channel>/image_raw`` (where ``gem-nuscenes-to-bag --raw-images`` writes). Topics given
+    explicitly that contradict the transport are refused.
+
+    Raises:
+        ParameterError: raw transport on ``.../compressed`` topics, or compressed transport on the raw defaults.
+    """
+    compressed_defaults = [f"/{c}/image_raw/compressed" for c in CAMERA_CHANNELS]
+    raw_defaults = [f"/{c}/image_raw" for c in CAMERA_CHANNELS]
+    if transport == "raw":
+        if topics == compressed_defaults:
+            return raw_defaults
+        wrong = [t for t in topics if t.rstrip("/").endswith("/compressed")]
+        if wrong:
+            raise ParameterError(f"parameter 'camera_topics' names compressed topics {wrong} but 'image_transport' is "
+                                 "'raw' (sensor_msgs/Image): give the raw topics (e.g. /cam_front/image_raw) or "
+                                 "image_transport:=compressed")
+    elif transport == "compressed":
+        wrong = [t for t in topics if t in raw_defaults]
+        if wrong:
+            raise ParameterError(f"parameter 'camera_topics' names raw image topics {wrong} but 'image_transport' "
+                                 "is 'compressed' (sensor_msgs/CompressedImage on <topic>/compressed): give "
+                                 "image_transport:=raw or the .../compressed topics")
+    return topics
 
 
 def _parameter_type(default: object) -> Parameter.Type:
@@ -270,6 +319,7 @@ def validate(values: dict[str, object]) -> NodeParams:
     if v["image_transport"] not in IMAGE_TRANSPORTS:
         raise ParameterError(f"parameter 'image_transport' must be one of {IMAGE_TRANSPORTS}, "
                              f"got {v['image_transport']!r}")
+    v["camera_topics"] = camera_topics_for_transport(list(v["camera_topics"]), str(v["image_transport"]))  # type: ignore[call-overload]
     if v["inference_trigger"] not in INFERENCE_TRIGGERS:
         raise ParameterError(f"parameter 'inference_trigger' must be one of {INFERENCE_TRIGGERS}, "
                              f"got {v['inference_trigger']!r}")
@@ -291,7 +341,9 @@ def validate(values: dict[str, object]) -> NodeParams:
     except ValueError as exc:
         raise ParameterError(f"parameter 'encoder_precision': {exc}") from None
     for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
-                "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period"):
+                "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period",
+                "odom_max_position", "odom_max_speed", "odom_max_yaw_rate", "odom_relocalise_after",
+                "max_world_age", "max_output_latency"):
         x = float(v[key])  # type: ignore[arg-type]
         if not (math.isfinite(x) and x > 0):
             raise ParameterError(f"parameter '{key}' must be a positive finite number, got {v[key]!r}")
@@ -417,6 +469,6 @@ def horizon_topic_suffix(horizon_s: float) -> str:
     return f"t{int(round(horizon_s * 1000)):04d}ms"
 
 
-__all__ = ["CAMERA_CHANNELS", "PARAMETERS", "NodeParams", "ParameterError", "declare_node_params", "validate",
+__all__ = ["CAMERA_CHANNELS", "PARAMETERS", "camera_topics_for_transport", "NodeParams", "ParameterError", "declare_node_params", "validate",
            "model_config", "output_grid", "horizon_topic_suffix", "SHIPPED_MODEL", "shipped_checkpoint",
            "resolve_checkpoint", "is_shipped_config"]

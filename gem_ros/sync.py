@@ -63,12 +63,21 @@ class CameraSynchroniser:
         self.queues: list[deque[tuple[int, Any]]] = [deque() for _ in range(num_cameras)]
         self.last_stamp_ns: list[int | None] = [None] * num_cameras
         self.unsynchronised: Counter[int] = Counter()  # camera index -> messages never used in a frame
+        # camera index -> its stamp minus the median of the six in the last attempted frame, ns: a camera whose
+        # offset stays beyond the tolerance is the one that keeps frames from forming (named in /diagnostics)
+        self.offset_ns: list[int | None] = [None] * num_cameras
+
+    def out_of_sync(self) -> dict[int, int]:
+        """camera index -> offset ns, for the cameras whose last offset from the others' median exceeds the
+        tolerance (they keep frames from forming)."""
+        return {cam: off for cam, off in enumerate(self.offset_ns) if off is not None and abs(off) > self.tolerance_ns}
 
     def reset(self) -> None:
         """Forget every queued message and the per-camera stamp order (after a time jump)."""
         for q in self.queues:
             q.clear()
         self.last_stamp_ns = [None] * self.num_cameras
+        self.offset_ns = [None] * self.num_cameras
 
     def add(self, camera: int, stamp_ns: int, msg: Any) -> SyncedFrame | None:
         """Queue one camera message; returns a frame when this message completes one.
@@ -95,6 +104,8 @@ class CameraSynchroniser:
             chosen.append(min(range(len(stamps)), key=lambda i: abs(stamps[i] - stamp_ns)))
         picked = [qq[i] for qq, i in zip(self.queues, chosen)]
         stamps = [s for s, _ in picked]
+        median = sorted(stamps)[len(stamps) // 2]
+        self.offset_ns = [s - median for s in stamps]
         if max(stamps) - min(stamps) > self.tolerance_ns:
             return None
         for cam, (qq, i) in enumerate(zip(self.queues, chosen)):

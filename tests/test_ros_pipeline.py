@@ -27,7 +27,9 @@ T0 = 1_000 * NS  # stamps start at 1000 s
 def running():
     """A node fed 6 keyframes (0.5 s apart): the last 5 make one full history -> at least one forecast."""
     domain = private_domain_id()
-    node = NodeProcess(domain, (*TINY_MODEL_ARGS, "-p", "min_probability:=0.05"))
+    # the queries below run long after the last frame: allow that world's age (max_world_age, tested in
+    # tests/test_faults_odometry.py)
+    node = NodeProcess(domain, (*TINY_MODEL_ARGS, "-p", "min_probability:=0.05", "-p", "max_world_age:=600.0"))
     probe = GraphProbe(domain)
     try:
         for topic in HORIZON_TOPICS:

@@ -45,6 +45,16 @@ gem_node:
     odom_topic: /odom
     # s: the odometry sample nearest to a frame's stamp must be at most this far away.
     odom_tolerance: 0.25
+    # m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible).
+    odom_max_position: 1.0e+6
+    # m/s: odometry implying a faster motion since the last accepted pose is rejected (odom_implausible;
+    # a jump, not a drive).
+    odom_max_speed: 70.0
+    # rad/s: odometry implying a faster turn since the last accepted pose is rejected (odom_implausible).
+    odom_max_yaw_rate: 3.0
+    # s: rejected odometry that stays consistent with itself this long is a relocalisation: the history is
+    # reset and the new poses are used (no forecast mixes poses from both sides of the jump).
+    odom_relocalise_after: 1.0
     # GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it
     # exists and the configuration is preset SMALL without overrides, else a randomly initialised model
     # (outputs are meaningless; a warning is logged).
@@ -127,6 +137,12 @@ gem_node:
     query_timeout: 5.0
     # s (wall clock) without a message before a camera is reported stale.
     camera_timeout: 1.0
+    # s (wall clock) since the kept world's newest frame was complete after which ~/query_occupancy answers
+    # success = false with the age (cameras stale or unsynchronised, inference stuck) and /diagnostics
+    # reports ERROR.
+    max_world_age: 5.0
+    # s: /diagnostics warns when an inference's outputs came later than this after its frame was complete.
+    max_output_latency: 1.0
     # s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the
     # history is reset.
     time_jump_threshold: 1.0
