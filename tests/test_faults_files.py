@@ -13,6 +13,11 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +34,7 @@ from gem_core.data.occ3d import label_path
 from gem_core.data.paths import UnsafePathError, path_inside
 from gem_core.evaluate import main as eval_main
 from gem_core.train import main as train_main
-from gem_ros.harness import REPO
+from gem_ros.harness import REPO, private_domain_id, ros_env
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
 SHIPPED = REPO / "models" / "gem_small_synth.pt"
@@ -223,6 +228,10 @@ def test_every_tool_refuses_nan_weights_in_one_line(nan_checkpoint: Path, tmp_pa
                                          "--samples", "1", "--init-from", str(nan_checkpoint), "--out",
                                          str(tmp_path / "run"), "--max-steps", "1", "--no-progress"]),
     }
+    node = subprocess.run([sys.executable, "-m", "gem_ros.node", "--ros-args", "-p", f"checkpoint:={nan_checkpoint}"],
+                          cwd=str(REPO), env=ros_env(private_domain_id()), capture_output=True, text=True, timeout=60)
+    assert node.returncode == 2, node.stderr  # not "ready", then "no world yet" forever
+    assert "gem_node: error:" in node.stderr and "non-finite weights" in node.stderr and "ready" not in node.stderr
     for tool, run in runs.items():
         assert run() == 1, tool
         err = capsys.readouterr().err.strip().splitlines()
@@ -230,3 +239,34 @@ def test_every_tool_refuses_nan_weights_in_one_line(nan_checkpoint: Path, tmp_pa
         assert "non-finite weights" in err[-1] and str(nan_checkpoint) in err[-1], (tool, err)
     assert not (tmp_path / "infer").exists() or not list((tmp_path / "infer").iterdir())
     assert not list((tmp_path / "run").glob("*.pt")) if (tmp_path / "run").exists() else True
+
+
+class _Payload:
+    """Unpickling this runs a shell command (the classic malicious checkpoint)."""
+
+    def __reduce__(self):
+        return (os.system, ("touch /tmp/gem18_pwned",))
+
+
+def test_pickled_code_in_a_checkpoint_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "evil.pt"
+    with open(path, "wb") as f:
+        pickle.dump({"format": "gem-checkpoint", "model": _Payload()}, f)
+    with pytest.raises(ValueError, match="cannot be read safely"):
+        load_checkpoint(path)
+    assert not Path("/tmp/gem18_pwned").exists()
+
+
+def test_killed_converter_leaves_only_a_partial_folder(tmp_path: Path) -> None:
+    root = write_nuscenes_fixture(tmp_path / "ns", duration_s=6.0)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "bags.convert_nuscenes", str(root), "--version", VERSION, "--out",
+                             str(out), "--quiet"], cwd=str(REPO), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = out / ".scene-0001.partial"
+    deadline = time.monotonic() + 50
+    while not partial.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert partial.exists(), "the converter finished before it could be killed"
+    assert [p.name for p in out.iterdir()] == [".scene-0001.partial"]  # no folder a reader takes for a bag
