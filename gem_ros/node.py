@@ -50,9 +50,9 @@ from gem_core.heads import plan_pose_at
 from gem_core.splat import splat_sparse
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
+from gem_ros.odometry_gate import OdometryGate, OdometryLimits
 from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix,
                             is_shipped_config, model_config, output_grid)
-from gem_ros.odometry_gate import OdometryGate, OdometryLimits
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None

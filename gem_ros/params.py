@@ -53,7 +53,8 @@ def _nominal_extrinsics() -> list[float]:
 PARAMETERS: dict[str, tuple[object, str]] = {
     "camera_topics": ([f"/{c}/image_raw/compressed" for c in CAMERA_CHANNELS],
                       "Camera image topics, one per camera in the model's camera order (front, front_right, "
-                      "front_left, back, back_left, back_right). CompressedImage or Image per image_transport."),
+                      "front_left, back, back_left, back_right). CompressedImage or Image per image_transport; "
+                      "with image_transport 'raw' these defaults become /<channel>/image_raw."),
     "camera_info_topics": ([f"/{c}/camera_info" for c in CAMERA_CHANNELS],
                            "sensor_msgs/CameraInfo topics, same order as camera_topics (K of the source image)."),
     "camera_frames": (list(CAMERA_CHANNELS),

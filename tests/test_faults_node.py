@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
 from gem_msgs.srv import QueryOccupancy
 from nav_msgs.msg import Path
@@ -24,7 +25,7 @@ from sensor_msgs.msg import Image
 from gem_ros.conversions import ns_to_stamp
 from gem_ros.harness import (REPO, TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id, ros_env)
-from gem_ros.params import CAMERA_CHANNELS
+from gem_ros.params import CAMERA_CHANNELS, PARAMETERS, ParameterError, validate
 
 NS = 1_000_000_000
 HALF = NS // 2
@@ -139,6 +140,20 @@ def test_raw_transport_subscribes_to_the_raw_topics() -> None:
 
         _first_plan(probe, rig, T0, node, publish)
         assert "Traceback" not in node.output()
+
+
+def test_topics_follow_the_transport_and_new_limits_are_checked() -> None:
+    defaults = {name: default for name, (default, _) in PARAMETERS.items()}
+    assert validate({**defaults, "image_transport": "raw"}).camera_topics == tuple(
+        f"/{c}/image_raw" for c in CAMERA_CHANNELS)
+    custom = [f"/rig/{c}/image" for c in CAMERA_CHANNELS]
+    assert validate({**defaults, "image_transport": "raw", "camera_topics": custom}).camera_topics == tuple(custom)
+    with pytest.raises(ParameterError, match="names raw image topics"):
+        validate({**defaults, "camera_topics": [f"/{c}/image_raw" for c in CAMERA_CHANNELS]})
+    for name in ("odom_max_speed", "odom_max_yaw_rate", "odom_max_position", "odom_relocalise_after",
+                 "max_world_age", "max_output_latency"):
+        with pytest.raises(ParameterError, match=name):
+            validate({**defaults, name: 0.0})
 
 
 def test_raw_transport_on_compressed_topics_is_refused_at_start() -> None:

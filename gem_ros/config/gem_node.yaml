@@ -3,7 +3,8 @@
 gem_node:
   ros__parameters:
     # Camera image topics, one per camera in the model's camera order (front, front_right, front_left,
-    # back, back_left, back_right). CompressedImage or Image per image_transport.
+    # back, back_left, back_right). CompressedImage or Image per image_transport; with image_transport
+    # 'raw' these defaults become /<channel>/image_raw.
     camera_topics:
       - /cam_front/image_raw/compressed
       - /cam_front_right/image_raw/compressed
