@@ -828,11 +828,12 @@ class GemNode(Node):
         level, message = DiagnosticStatus.OK, "running"
         if stale:
             level, message = DiagnosticStatus.WARN, f"no inference possible: stale cameras {', '.join(stale)}"
-        elif out_of_sync and since_sync > self.p.camera_timeout:
+        elif since_sync > self.p.camera_timeout and all(t is not None for t in self.last_receipt):
+            # every camera sends, yet no frame forms: their stamps disagree (named when one camera is off)
             level, message = DiagnosticStatus.WARN, (
-                f"no synchronised frame for {since_sync:.1f} s: " + ", ".join(
+                f"no synchronised frame for {since_sync:.1f} s: " + (", ".join(
                     f"{self.camera_names[c]} stamps {off / 1e6:+.0f} ms off the others" for c, off in out_of_sync.items())
-                + f" (sync_tolerance {self.p.sync_tolerance * 1e3:.0f} ms)")
+                    or "the camera stamps do not agree") + f" (sync_tolerance {self.p.sync_tolerance * 1e3:.0f} ms)")
         elif sum(rejected.values()):
             level, message = DiagnosticStatus.WARN, "some inputs rejected: " + ", ".join(
                 f"{r.value}={c}" for r, c in rejected.items() if c)

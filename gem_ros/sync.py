@@ -63,21 +63,31 @@ class CameraSynchroniser:
         self.queues: list[deque[tuple[int, Any]]] = [deque() for _ in range(num_cameras)]
         self.last_stamp_ns: list[int | None] = [None] * num_cameras
         self.unsynchronised: Counter[int] = Counter()  # camera index -> messages never used in a frame
-        # camera index -> its stamp minus the median of the six in the last attempted frame, ns: a camera whose
-        # offset stays beyond the tolerance is the one that keeps frames from forming (named in /diagnostics)
-        self.offset_ns: list[int | None] = [None] * num_cameras
+        # per camera, its stamp minus the median of the others' picked stamps in each of the last N attempted frames
+        # (ns). A single attempt can blame the wrong camera (a camera whose message of the next frame came
+        # first looks early until the others follow); over N attempts the one that keeps frames from forming
+        # is off in every one (see offset_ns, out_of_sync).
+        self._offsets: list[deque[int]] = [deque(maxlen=num_cameras) for _ in range(num_cameras)]
+
+    @property
+    def offset_ns(self) -> list[int | None]:
+        """Per camera, its smallest offset (ns, signed) from the other cameras' median over the last N attempted
+        frames; None before the first attempt. Near 0 for a camera in sync."""
+        return [min(d, key=abs) if d else None for d in self._offsets]
 
     def out_of_sync(self) -> dict[int, int]:
-        """camera index -> offset ns, for the cameras whose last offset from the others' median exceeds the
-        tolerance (they keep frames from forming)."""
-        return {cam: off for cam, off in enumerate(self.offset_ns) if off is not None and abs(off) > self.tolerance_ns}
+        """camera index -> offset ns (:attr:`offset_ns`) of the cameras off by more than the tolerance in each
+        of the last N attempts: they keep frames from forming."""
+        return {cam: off for cam, off in enumerate(self.offset_ns)
+                if off is not None and len(self._offsets[cam]) == self.num_cameras and abs(off) > self.tolerance_ns}
 
     def reset(self) -> None:
         """Forget every queued message and the per-camera stamp order (after a time jump)."""
         for q in self.queues:
             q.clear()
         self.last_stamp_ns = [None] * self.num_cameras
-        self.offset_ns = [None] * self.num_cameras
+        for d in self._offsets:
+            d.clear()
 
     def add(self, camera: int, stamp_ns: int, msg: Any) -> SyncedFrame | None:
         """Queue one camera message; returns a frame when this message completes one.
@@ -104,8 +114,9 @@ class CameraSynchroniser:
             chosen.append(min(range(len(stamps)), key=lambda i: abs(stamps[i] - stamp_ns)))
         picked = [qq[i] for qq, i in zip(self.queues, chosen)]
         stamps = [s for s, _ in picked]
-        median = sorted(stamps)[len(stamps) // 2]
-        self.offset_ns = [s - median for s in stamps]
+        for cam, (d, s) in enumerate(zip(self._offsets, stamps)):
+            others = sorted(stamps[:cam] + stamps[cam + 1:])
+            d.append(s - others[len(others) // 2] if others else 0)
         if max(stamps) - min(stamps) > self.tolerance_ns:
             return None
         for cam, (qq, i) in enumerate(zip(self.queues, chosen)):

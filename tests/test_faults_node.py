@@ -22,10 +22,11 @@ from nav_msgs.msg import Path
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
-from gem_ros.conversions import ns_to_stamp
+from gem_ros.conversions import ns_to_stamp, stamp_to_ns
 from gem_ros.harness import (REPO, TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id, ros_env)
 from gem_ros.params import CAMERA_CHANNELS, PARAMETERS, ParameterError, validate
+from gem_ros.sync import CameraSynchroniser
 
 NS = 1_000_000_000
 HALF = NS // 2
@@ -56,9 +57,27 @@ def _first_plan(probe: GraphProbe, rig: SyntheticCameras, stamp: int, node: Node
     return stamp
 
 
+@pytest.mark.parametrize("late_cam, offset_ms", [(5, 125), (0, -125), (2, 125)])
+def test_synchroniser_names_the_camera_that_is_off(late_cam: int, offset_ms: int) -> None:
+    sync = CameraSynchroniser(6, 0.05)
+    for k in range(12):  # 2 Hz frames; each frame's six messages arrive one after another, as from a rig
+        for cam in range(6):
+            sync.add(cam, T0 + k * HALF + (offset_ms * 1_000_000 if cam == late_cam else 0), None)
+            if k >= 2:  # mid-frame, a single attempt would blame the cameras already on the next frame
+                assert sync.out_of_sync() == {late_cam: offset_ms * 1_000_000}, (k, cam, sync.offset_ns)
+    assert sum(sync.unsynchronised.values()) > 0 and sync.unsynchronised[late_cam] > 0
+    # a rig that fires 8 ms apart is in sync: frames form, nobody is blamed
+    sync, frames = CameraSynchroniser(6, 0.05), 0
+    for k in range(12):
+        for cam in range(6):
+            frames += sync.add(cam, T0 + k * HALF + cam * 8_000_000, None) is not None
+            assert sync.out_of_sync() == {}
+    assert frames == 12
+
+
 def test_unsynchronised_camera_is_named_and_a_stale_world_is_refused() -> None:
     domain = private_domain_id()
-    args = (*TINY_MODEL_ARGS, "-p", "diagnostics_period:=0.3", "-p", "max_world_age:=3.0",
+    args = (*TINY_MODEL_ARGS, "-p", "diagnostics_period:=0.3", "-p", "max_world_age:=4.0",
             "-p", "max_output_latency:=0.001")
     with NodeProcess(domain, args) as node, GraphProbe(domain) as probe:
         probe.subscribe(Path, "/gem_node/plan")
@@ -77,13 +96,13 @@ def test_unsynchronised_camera_is_named_and_a_stale_world_is_refused() -> None:
 
         # cam_back_right's stamps run 125 ms late (sync_tolerance 50 ms): no frame forms any more.
         late = 125_000_000
-        time.sleep(1.0)  # an inference already running may still publish
-        plans = probe.count("/gem_node/plan")
-        for _ in range(16):
+        first_late = stamp
+        for _ in range(24):
             probe.publish_frame(rig, stamp, images={5: rig.image_msg(5, stamp + late)})
             stamp += HALF
             time.sleep(0.2)
-        assert probe.count("/gem_node/plan") == plans  # nothing forecast from unsynchronised frames
+        # nothing forecast from unsynchronised frames (an inference started before may still have published)
+        assert all(stamp_to_ns(m.header.stamp) < first_late for m in probe.received["/gem_node/plan"])
         cam = _wait_status(probe, "gem_node: camera cam_back_right", lambda s: "out of sync" in s.message)
         assert cam is not None, _status(probe, "gem_node: camera cam_back_right")
         assert cam.level == DiagnosticStatus.WARN and "+125 ms" in cam.message, cam
@@ -98,11 +117,11 @@ def test_unsynchronised_camera_is_named_and_a_stale_world_is_refused() -> None:
         pv = {kv.key: kv.value for kv in pipeline.values}
         assert int(pv["rejected.unsynchronised"]) > 0 and pv["stale_cameras"] == "", pv
 
-        # the kept world is now older than max_world_age (3 s): refused with its age and the reason
+        # the kept world is now older than max_world_age (4 s): refused with its age and the reason
         resp = probe.call(QueryOccupancy, "/gem_node/query_occupancy",
                           QueryOccupancy.Request(time_from_observation=1.0), 20.0)
         assert not resp.success
-        assert "s old (max_world_age 3 s)" in resp.message and "cam_back_right +125 ms" in resp.message, resp.message
+        assert "s old (max_world_age 4 s)" in resp.message and "cam_back_right +125 ms" in resp.message, resp.message
         old = _wait_status(probe, "gem_node: output freshness", lambda s: s.level == DiagnosticStatus.ERROR)
         assert old is not None and "max_world_age" in old.message, _status(probe, "gem_node: output freshness")
         assert node.proc.poll() is None and "Traceback" not in node.output(), node.output()
