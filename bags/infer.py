@@ -48,6 +48,7 @@ from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_ros.errors import InputRejected, RejectReason
+from gem_ros.odometry_gate import OdometryGate, OdometryLimits
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
@@ -59,6 +60,7 @@ HISTORY_LENGTH = 2.0        # s of frames kept
 HISTORY_TOLERANCE = 0.1     # s: a history frame may be this far from its ideal time
 ODOM_TOLERANCE = 0.25       # s: a frame needs an odometry sample this near
 TIME_JUMP_THRESHOLD = 1.0   # s: a stamp this far behind the newest one seen resets the history (a looped bag)
+ODOM_LIMITS = OdometryLimits()  # odom_max_position, odom_max_speed, odom_max_yaw_rate, odom_relocalise_after
 
 
 class BagInputError(ValueError):
@@ -76,6 +78,8 @@ class BagContext:
     odom_poses: np.ndarray                   # [P, 4, 4] base_link -> odom
     odom_twist: np.ndarray                   # [P, 6] (vx, vy, vz, wx, wy, wz) body frame
     gt: dict[int, tuple[np.ndarray, np.ndarray]]  # stamp ns -> (semantics [X, Y, Z] uint8, mask bool)
+    odom_rejected: int = 0                   # implausible odometry samples dropped (plausible_odometry)
+    relocalisations: tuple[int, ...] = ()    # stamps ns where a persisting jump was taken as a relocalisation
 
     def pose_at(self, ns: int) -> np.ndarray:
         """[4, 4] base_link -> odom of the odometry sample nearest to ``ns``."""
@@ -111,6 +115,34 @@ def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tup
     sem[i, j, k] = points["label"][inside]
     mask[i, j, k] = points["visible"][inside].astype(bool)
     return sem, mask
+
+
+def plausible_odometry(stamps: np.ndarray, poses: np.ndarray, limits: OdometryLimits = ODOM_LIMITS
+                       ) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Which odometry samples gem_node would use (:class:`gem_ros.odometry_gate.OdometryGate`, its defaults).
+
+    Args:
+        stamps: [P] int64 ns, sorted; poses: [P, 4, 4] base_link -> odom.
+
+    Returns:
+        (keep [P] bool, stamps ns of the relocalisations: persisting jumps, where the history must restart).
+    """
+    gate = OdometryGate(limits)
+    keep = np.zeros(len(stamps), bool)
+    relocalisations = []
+    for i, (stamp, pose) in enumerate(zip(stamps.tolist(), poses)):
+        if gate.reference is not None and stamp <= gate.reference[0]:
+            continue  # a repeated stamp (gem_node rejects it as out of order)
+        try:
+            relocalised = gate.check(stamp, pose)
+        except InputRejected:
+            continue
+        if relocalised:
+            gate.reset()
+            relocalisations.append(stamp)
+        gate.accept(stamp, pose)
+        keep[i] = True
+    return keep, tuple(relocalisations)
 
 
 def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
@@ -156,8 +188,11 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
     if not stamps:
         raise BagInputError(f"bag has no {ODOM_TOPIC} messages (needed for the ego motion)")
     order = np.argsort(stamps, kind="stable")
-    return BagContext({c: cam_to_ego[frame_id(c)] for c in CAMERA_CHANNELS}, intrinsics,
-                      np.asarray(stamps, np.int64)[order], np.stack(poses)[order], np.asarray(twists)[order], gt)
+    stamps_sorted, poses_sorted, twists_sorted = np.asarray(stamps, np.int64)[order], np.stack(poses)[order], \
+        np.asarray(twists)[order]
+    keep, relocalisations = plausible_odometry(stamps_sorted, poses_sorted)  # as gem_node: no forecast from a jump
+    return BagContext({c: cam_to_ego[frame_id(c)] for c in CAMERA_CHANNELS}, intrinsics, stamps_sorted[keep],
+                      poses_sorted[keep], twists_sorted[keep], gt, int((~keep).sum()), relocalisations)
 
 
 def image_topics(reader: AnyReader) -> dict[str, str]:
@@ -190,12 +225,14 @@ class KeyframeFeed:
         num_cameras: cameras per frame, in the model's camera order.
         pose_of: stamp ns -> [4, 4] base -> odom pose, or None when there is no odometry near it
             (the frame is then rejected, NO_ODOMETRY); None = every frame is accepted.
+        relocalisations: stamps ns of odometry relocalisations (:func:`plausible_odometry`): a frame after one
+            restarts the history (counted in ``resets``), so that no forecast mixes poses across the jump.
     """
 
     def __init__(self, cfg: ModelConfig, num_cameras: int = len(CAMERA_CHANNELS),
                  pose_of: Callable[[int], np.ndarray | None] | None = None, sync_tolerance: float = SYNC_TOLERANCE,
                  history_length: float = HISTORY_LENGTH, history_tolerance: float = HISTORY_TOLERANCE,
-                 time_jump_threshold: float = TIME_JUMP_THRESHOLD) -> None:
+                 time_jump_threshold: float = TIME_JUMP_THRESHOLD, relocalisations: Sequence[int] = ()) -> None:
         self.sync = CameraSynchroniser(num_cameras, sync_tolerance)
         self.history = FrameHistory(history_length, cfg.frame_dt, cfg.num_history, history_tolerance)
         self.pose_of = pose_of
@@ -206,6 +243,7 @@ class KeyframeFeed:
         self.newest_seen_ns: int | None = None
         self.last_kept_ns: int | None = None
         self.last_inferred_ns: int | None = None
+        self.relocalisations = sorted(int(r) for r in relocalisations)
 
     def _check_time(self, stamp_ns: int) -> None:
         if self.newest_seen_ns is not None and stamp_ns < self.newest_seen_ns - self.time_jump_ns:
@@ -234,6 +272,11 @@ class KeyframeFeed:
             if frame.pose is None:
                 self.rejected[RejectReason.NO_ODOMETRY] += 1
                 return None
+        newest = self.history.newest
+        if newest is not None and any(newest.stamp_ns < r <= frame.stamp_ns for r in self.relocalisations):
+            self.resets += 1  # the odometry relocalised between the history and this frame
+            self.history.reset()
+            self.last_kept_ns = self.last_inferred_ns = None
         if self.last_kept_ns is not None and frame.stamp_ns - self.last_kept_ns < self.keyframe_spacing_ns:
             return None
         try:
@@ -344,7 +387,9 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
         ctx = read_context(reader, bag)
         cams = image_topics(reader)
         camera_index = {topic: CAMERA_CHANNELS.index(ch) for topic, ch in cams.items()}
-        feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near)
+        feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near, relocalisations=ctx.relocalisations)
+        if ctx.odom_rejected:
+            feed.rejected[RejectReason.ODOM_IMPLAUSIBLE] = ctx.odom_rejected
         conns = [c for c in reader.connections if c.topic in cams]
         eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
         times = list(opts.horizons) + eval_times

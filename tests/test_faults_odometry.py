@@ -70,6 +70,35 @@ def test_limits_must_be_positive() -> None:
         OdometryLimits(max_speed=0.0)
 
 
+def test_gate_defaults_are_the_nodes_parameters() -> None:
+    from gem_ros.params import PARAMETERS
+
+    limits = OdometryLimits()
+    for name in ("max_position", "max_speed", "max_yaw_rate", "relocalise_after"):
+        assert PARAMETERS[f"odom_{name}"][0] == getattr(limits, name), name
+
+
+def test_bag_infer_drops_implausible_odometry_and_restarts_after_a_relocalisation() -> None:
+    from bags.infer import KeyframeFeed, plausible_odometry
+    from gem_core.config import SMALL
+
+    stamps = np.arange(20, dtype=np.int64) * HALF
+    xs = [5.0 * k * 0.5 for k in range(20)]
+    xs[3] = 1e15                      # an outlier
+    xs[4] = 1e5                       # another
+    for k in range(10, 20):
+        xs[k] += 1e5                  # a jump that stays
+    keep, relocalisations = plausible_odometry(stamps, np.stack([pose(x) for x in xs]))
+    assert keep.tolist() == [True] * 3 + [False] * 2 + [True] * 5 + [False] * 2 + [True] * 8
+    assert relocalisations == (int(stamps[12]),)
+    # the offline feed restarts its history at the relocalisation (as the node resets), so no forecast spans it
+    feed = KeyframeFeed(SMALL, num_cameras=1, pose_of=lambda ns: np.eye(4), relocalisations=relocalisations)
+    outputs = [feed.add(0, int(s), None) for s in stamps]
+    spans = [(f[0].stamp_ns, f[-1].stamp_ns) for f in outputs if f is not None]
+    assert feed.resets == 1 and spans
+    assert all(not (a < relocalisations[0] <= b) for a, b in spans), spans
+
+
 def _plan_extent(msg: Path) -> float:
     return max(max(abs(p.pose.position.x), abs(p.pose.position.y)) for p in msg.poses)
 
