@@ -3,6 +3,8 @@
 Output (``version`` defaults to ``v1.0-synth``)::
 
     <out>/v1.0-synth/{scene,sample,sample_data,ego_pose,calibrated_sensor,sensor,log}.json
+    <out>/v1.0-synth/{category,attribute,visibility,instance,sample_annotation,map}.json   boxes, map
+    <out>/maps/<map token>.png                                 semantic prior of each scene (0.1 m/px)
     <out>/samples/CAM_*/<scene>__<CHANNEL>__<timestamp>.jpg    key frames (2 Hz)
     <out>/sweeps/CAM_*/...jpg                                  the other camera frames (12 Hz in all)
     <out>/samples/LIDAR_TOP/...pcd.bin                         float32 (x, y, z, intensity, ring), key frames
@@ -13,7 +15,10 @@ Output (``version`` defaults to ``v1.0-synth``)::
 The dataset is assembled in ``<out>.partial-*`` and renamed into place at the end, so an interrupted
 run never leaves a complete-looking ``<out>``. Everything derives from ``seed``: the same seed and
 config give byte-identical label files (and tables and images on the same library versions).
-All sensors of a key frame share its timestamp; camera frames are 1/camera_hz apart.
+All sensors of a key frame share its timestamp; camera frames are 1/camera_hz apart; a sweep's
+``sample_token`` is the keyframe that follows it (as nuScenes). The global frame is the scene's world
+shifted so that its ground raster starts at (0, 0) (the map PNG's origin, see ``annotations``). The
+13 tables load in the official nuscenes-devkit (``NuScenes(version, dataroot)``).
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ from tqdm import tqdm
 
 from gem_core.data.nuscenes import CAMERA_CHANNELS, LIDAR_CHANNEL
 from gem_core.data.occ3d import save_labels
+from gem_core.data.synth.annotations import (box_record_fields, dataset_tables, keyframe_boxes, map_png,
+                                             points_in_box, visibility_token, visible_fraction, LABEL_CATEGORY)
 from gem_core.data.splits import deterministic_split
 from gem_core.data.synth.rig import rotmat_to_quat_wxyz, rotz
 from gem_core.data.synth.world import SynthConfig, SynthScene
@@ -41,6 +48,8 @@ DEFAULT_VERSION = "v1.0-synth"
 COMPLETE_MARKER = "SYNTH_COMPLETE"
 _BASE_TIMESTAMP_US = 1_600_000_000_000_000
 _SCENE_SPACING_US = 1_000_000_000  # 1000 s between scene starts
+SCENE_TABLES: tuple[str, ...] = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log",
+                                 "instance", "sample_annotation", "map")
 
 
 def make_token(*parts: object) -> str:
@@ -57,9 +66,15 @@ def scene_name(index: int) -> str:
     return f"synth-{index:04d}"
 
 
-def _pose_record(token: str, timestamp: int, xyyaw: np.ndarray) -> dict[str, Any]:
+def _pose_record(token: str, timestamp: int, xyyaw: np.ndarray, offset: np.ndarray) -> dict[str, Any]:
+    """An ego_pose record from a world pose (x, y, yaw); global = world + offset."""
     return {"token": token, "timestamp": int(timestamp), "rotation": rotmat_to_quat_wxyz(rotz(float(xyyaw[2]))),
-            "translation": [float(xyyaw[0]), float(xyyaw[1]), 0.0]}
+            "translation": [float(xyyaw[0] + offset[0]), float(xyyaw[1] + offset[1]), 0.0]}
+
+
+def global_offset(scene: SynthScene) -> np.ndarray:
+    """[2] world -> global shift of a scene: its ground raster (and map PNG) starts at global (0, 0)."""
+    return -np.asarray(scene.ground.origin, dtype=np.float64)
 
 
 def sensor_records(dataset_seed: int) -> list[dict[str, Any]]:
@@ -79,7 +94,8 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
     n_key = config.num_keyframes
     n_frames = (n_key - 1) * fpk + 1
     t0_us = _BASE_TIMESTAMP_US + index * _SCENE_SPACING_US
-    tables: dict[str, list] = {k: [] for k in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")}
+    tables: dict[str, list] = {k: [] for k in SCENE_TABLES}
+    offset = global_offset(scene)
     log_token = make_token(dataset_seed, name, "log")
     scene_token = make_token(dataset_seed, name, "scene")
     tables["log"].append({"token": log_token, "logfile": f"{name}-seed{seed}", "vehicle": "synth-ego",
@@ -108,6 +124,25 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
         "translation": lid.sensor_to_ego[:3, 3].tolist(), "rotation": rotmat_to_quat_wxyz(lid.sensor_to_ego[:3, :3]),
         "camera_intrinsic": []})
 
+    # Boxes: one instance per annotated object, its annotations linked in keyframe order.
+    chains: dict[str, list[dict[str, Any]]] = {}
+    categories: dict[str, int] = {}
+
+    def annotate(k: int, t: float, lidar_points: np.ndarray, depths: list[np.ndarray]) -> None:
+        ego = scene.ego_pose(t)
+        world_pts = lidar_points[:, :3].astype(np.float64) @ (ego @ lid.sensor_to_ego)[:3, :3].T \
+            + (ego @ lid.sensor_to_ego)[:3, 3]
+        for box in keyframe_boxes(scene, t):
+            rec = {"token": make_token(dataset_seed, name, "sample_annotation", box.instance, k),
+                   "sample_token": sample_tokens[k],
+                   "instance_token": make_token(dataset_seed, name, "instance", box.instance),
+                   "visibility_token": visibility_token(visible_fraction(box, sensors.cameras, ego, depths)),
+                   "attribute_tokens": [make_token(dataset_seed, "attribute", box.attribute)] if box.attribute else [],
+                   **box_record_fields(box, offset),
+                   "prev": "", "next": "", "num_lidar_pts": points_in_box(world_pts, box), "num_radar_pts": 0}
+            chains.setdefault(box.instance, []).append(rec)
+            categories[box.instance] = box.label
+
     sd_token = {}  # (channel, frame) -> token
     infos: dict[str, dict[str, Any]] = {}
     h, w = config.image_size
@@ -116,7 +151,7 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
         t = j / config.camera_hz
         ts = t0_us + int(round(j * 1e6 / config.camera_hz))
         is_key = j % fpk == 0
-        k_near = min(n_key - 1, int(round(j / fpk)))
+        k_next = -(-j // fpk)  # a sweep belongs to the keyframe that follows it (nuScenes)
         if is_key:
             ts = key_ts[j // fpk]
         xyyaw = scene.ego_pose_xyyaw(t)
@@ -133,9 +168,9 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
                 raise RuntimeError(f"JPEG encoding failed for {rel}")
             (out / rel).write_bytes(buf.tobytes())
             pose_tok = make_token(dataset_seed, name, "ego_pose", ch, j)
-            tables["ego_pose"].append(_pose_record(pose_tok, ts, xyyaw))
+            tables["ego_pose"].append(_pose_record(pose_tok, ts, xyyaw, offset))
             tables["sample_data"].append({
-                "token": tok, "sample_token": sample_tokens[k_near], "ego_pose_token": pose_tok,
+                "token": tok, "sample_token": sample_tokens[k_next], "ego_pose_token": pose_tok,
                 "calibrated_sensor_token": cs_tokens[ch], "timestamp": ts, "fileformat": "jpg",
                 "is_key_frame": is_key, "height": h, "width": w, "filename": rel,
                 "prev": make_token(dataset_seed, name, "sample_data", ch, j - 1) if j else "",
@@ -149,7 +184,7 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
         (out / rel).write_bytes(points.astype(np.float32).tobytes())
         tok = make_token(dataset_seed, name, "sample_data", LIDAR_CHANNEL, k)
         pose_tok = make_token(dataset_seed, name, "ego_pose", LIDAR_CHANNEL, k)
-        tables["ego_pose"].append(_pose_record(pose_tok, ts, xyyaw))
+        tables["ego_pose"].append(_pose_record(pose_tok, ts, xyyaw, offset))
         tables["sample_data"].append({
             "token": tok, "sample_token": sample_tokens[k], "ego_pose_token": pose_tok,
             "calibrated_sensor_token": cs_tokens[LIDAR_CHANNEL], "timestamp": ts, "fileformat": "pcd",
@@ -159,7 +194,8 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
         labels = sensors.labels_from_views(scene, t, [v.depth for v in views], range_image)
         gt_rel = f"gts/{name}/{sample_tokens[k]}/labels.npz"
         save_labels(out / gt_rel, labels)
-        ego_rec = _pose_record("", ts, xyyaw)
+        annotate(k, t, points, [v.depth for v in views])
+        ego_rec = _pose_record("", ts, xyyaw, offset)
         infos[sample_tokens[k]] = {
             "timestamp": ts, "ego_pose": {"translation": ego_rec["translation"], "rotation": ego_rec["rotation"]},
             "camera_sensor": {cam.channel: {
@@ -171,6 +207,18 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
                 for cam in sensors.cameras},
             "gt_path": gt_rel, "prev": sample_tokens[k - 1] if k else "",
             "next": sample_tokens[k + 1] if k + 1 < n_key else ""}
+    for instance, recs in chains.items():
+        for a, b in zip(recs[:-1], recs[1:]):
+            a["next"], b["prev"] = b["token"], a["token"]
+        tables["sample_annotation"].extend(recs)
+        tables["instance"].append({
+            "token": recs[0]["instance_token"], "nbr_annotations": len(recs),
+            "category_token": make_token(dataset_seed, "category", LABEL_CATEGORY[categories[instance]]),
+            "first_annotation_token": recs[0]["token"], "last_annotation_token": recs[-1]["token"]})
+    map_token = make_token(dataset_seed, name, "map")
+    map_png(scene.ground, offset, out / "maps" / f"{map_token}.png")
+    tables["map"].append({"token": map_token, "log_tokens": [log_token], "category": "semantic_prior",
+                          "filename": f"maps/{map_token}.png"})
     tables["scene_infos"] = [{name: infos}]
     return tables
 
@@ -212,6 +260,7 @@ def generate_dataset(out: str | Path, num_scenes: int, seed: int = 0, config: Sy
         (tmp / "sweeps" / ch).mkdir(parents=True)
     (tmp / "samples" / LIDAR_CHANNEL).mkdir(parents=True)
     (tmp / version).mkdir()
+    (tmp / "maps").mkdir()
     try:
         jobs = [(tmp, i, seed, config) for i in range(num_scenes)]
         if workers <= 1:
@@ -221,13 +270,14 @@ def generate_dataset(out: str | Path, num_scenes: int, seed: int = 0, config: Sy
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 results = list(tqdm(pool.map(_write_scene_job, jobs), total=num_scenes, desc="gem-synth",
                                     unit="scene", disable=not progress))
-        merged: dict[str, list] = {k: [] for k in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "log")}
+        merged: dict[str, list] = {k: [] for k in SCENE_TABLES}
         scene_infos: dict[str, Any] = {}
         for res in results:
             for key in merged:
                 merged[key].extend(res[key])
             scene_infos.update(res["scene_infos"][0])
         merged["sensor"] = sensor_records(seed)
+        merged.update(dataset_tables(lambda *parts: make_token(seed, *parts)))
         for key, records in merged.items():
             with open(tmp / version / f"{key}.json", "w", encoding="utf-8") as f:
                 json.dump(records, f, indent=0)
@@ -251,4 +301,4 @@ def generate_dataset(out: str | Path, num_scenes: int, seed: int = 0, config: Sy
 
 
 __all__ = ["generate_dataset", "write_scene", "make_token", "scene_seed", "scene_name", "DEFAULT_VERSION",
-           "COMPLETE_MARKER", "sensor_records"]
+           "COMPLETE_MARKER", "sensor_records", "global_offset", "SCENE_TABLES"]
