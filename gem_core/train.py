@@ -288,17 +288,16 @@ def balanced_class_weights(dataset: Dataset, label_grid: GridConfig, model_grid:
         dataset: an OccDataset (or a Subset of one).
         label_grid, model_grid: the label files' grid and the supervision grid.
     """
-    from gem_core.data.occ3d import label_path, load_labels
+    from gem_core.data.occ3d import load_labels
 
     indices = list(getattr(dataset, "indices", range(len(dataset))))
     base = getattr(dataset, "dataset", dataset)
-    if not hasattr(base, "items"):
+    if not hasattr(base, "label_file"):
         raise TypeError("balanced_class_weights needs an OccDataset (or a Subset of one)")
     factor = coarsening_factor(label_grid, model_grid)
     counts = np.zeros(NUM_CLASSES, dtype=np.float64)
     for index in indices[::max(1, every)]:
-        scene, i = base.items[index]
-        lb = load_labels(label_path(base.root, scene["name"], scene["sample_tokens"][i]), label_grid)
+        lb = load_labels(base.label_file(index), label_grid)
         labels, mask = coarsen_labels(torch.from_numpy(lb.semantics.astype(np.int64)),
                                       torch.from_numpy(lb.mask_camera.astype(bool)), factor)
         counts += np.bincount(labels[mask].numpy(), minlength=NUM_CLASSES)

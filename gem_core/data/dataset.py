@@ -8,6 +8,8 @@ dataset has no LIDAR_TOP).
 
 from __future__ import annotations
 
+import ctypes
+import gc
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,8 +19,9 @@ from torch.utils.data import Dataset
 
 from gem_core.config import OCC3D_GRID, GridConfig
 from gem_core.data.images import ImageConfig, load_image
-from gem_core.data.nuscenes import CAMERA_CHANNELS, LIDAR_CHANNEL, NuScenesFormatError, NuScenesTables
-from gem_core.data.occ3d import label_path, load_labels
+from gem_core.data.index import KeyframeIndex
+from gem_core.data.nuscenes import CAMERA_CHANNELS, NuScenesTables
+from gem_core.data.occ3d import label_path, load_annotations, load_labels, resolve_gt_path
 from gem_core.data.sample import Sample
 from gem_core.data.splits import resolve_split
 
@@ -34,7 +37,9 @@ class DatasetConfig:
         cameras: camera channels, in output order.
         load_lidar: read LIDAR_TOP points (None in the Sample when False or absent).
         grid: the label grid (shape checked when loading labels).
-        split_file: optional JSON split file, overriding ``<root>/annotations.json``.
+        split_file: optional JSON split file, overriding ``<occ3d root>/annotations.json``.
+        load_boxes: give each Sample the future keyframes' agent boxes (vehicles, pedestrians) from
+            sample_annotation, for the box-based collision rate (None in the Sample when the tables have none).
     """
 
     image: ImageConfig = field(default_factory=ImageConfig)
@@ -44,6 +49,7 @@ class DatasetConfig:
     load_lidar: bool = True
     grid: GridConfig = OCC3D_GRID
     split_file: str | None = None
+    load_boxes: bool = False
 
     def __post_init__(self) -> None:
         if self.num_history < 1 or self.num_future < 0:
@@ -78,11 +84,18 @@ def load_lidar_points(path: Path) -> np.ndarray:
 class OccDataset(Dataset):
     """Occupancy-forecasting samples from a nuScenes-format root with Occ3D labels.
 
+    At construction the tables are read (key frames only), everything an item needs is resolved into a
+    compact `KeyframeIndex` and the tables are dropped, so forked DataLoader workers share a few numpy
+    buffers instead of copying millions of Python dicts.
+
     Args:
-        root: dataset root holding ``<version>/*.json``, ``samples/``, ``gts/`` (and ``annotations.json``).
+        root: nuScenes root holding ``<version>/*.json``, ``samples/`` (and ``gts/`` when Occ3D lies inside it).
         version: table folder, e.g. "v1.0-trainval", "v1.0-mini", "v1.0-synth".
         split: "train", "val", "mini_train", "mini_val" or "all" (see ``gem_core.data.splits``).
         config: what to load.
+        occ3d_root: the Occ3D-nuScenes folder (``gts/``, ``annotations.json``); None = ``root``. Label
+            files are those that ``annotations.json`` names (``gt_path``), else
+            ``<occ3d_root>/gts/<scene>/<token>/labels.npz``.
 
     Raises:
         NuScenesFormatError: broken tables (message names the file).
@@ -90,94 +103,101 @@ class OccDataset(Dataset):
     """
 
     def __init__(self, root: str | Path, version: str = "v1.0-trainval", split: str = "train",
-                 config: DatasetConfig = DatasetConfig()) -> None:
+                 config: DatasetConfig = DatasetConfig(), occ3d_root: str | Path | None = None) -> None:
         self.root = Path(root)
+        self.occ3d_root = self.root if occ3d_root is None else Path(occ3d_root)
+        if occ3d_root is not None and not self.occ3d_root.is_dir():
+            raise FileNotFoundError(f"Occ3D root {self.occ3d_root} does not exist")
         self.config = config
-        self.tables = NuScenesTables(self.root, version)
-        names = [s["name"] for s in self.tables.scenes]
-        self.scene_names = resolve_split(self.root, version, split, names, config.split_file)
-        # Items: (scene record, index of "now" within the scene's keyframes).
-        self.items: list[tuple[dict, int]] = []
+        self.version = version
+        tables = NuScenesTables(self.root, version, keyframes_only=True, annotations=config.load_boxes)
+        ann_path = self.occ3d_root / "annotations.json"
+        ann = load_annotations(ann_path) if ann_path.is_file() else None
+        names = [s["name"] for s in tables.scenes]
+        self.scene_names = resolve_split(self.occ3d_root, version, split, names, config.split_file,
+                                         annotation_splits=ann.splits if ann is not None else None)
+        gt_paths = ann.gt_paths if ann is not None else {}
+
+        def label_file(scene_name: str, token: str) -> Path:
+            given = gt_paths.get((scene_name, token))
+            return resolve_gt_path(self.occ3d_root, given) if given else label_path(self.occ3d_root, scene_name, token)
+
+        self.index = KeyframeIndex.build(tables, self.scene_names, config.cameras, label_file,
+                                         load_lidar=config.load_lidar, load_boxes=config.load_boxes)
+        self.table_dir = tables.table_dir
+        del tables, ann, gt_paths
+        # Items: the keyframe index f of "now" for every keyframe with its whole window inside its scene.
         h, k = config.num_history, config.num_future
-        for name in self.scene_names:
-            scene = self.tables.scene_by_name(name)
-            n = len(scene["sample_tokens"])
-            self.items.extend((scene, i) for i in range(h - 1, n - k))
+        starts = self.index.scene_start
+        self.items = np.concatenate([np.arange(a + h - 1, b - k, dtype=np.int64)
+                                     for a, b in zip(starts[:-1], starts[1:])] or [np.zeros(0, np.int64)])
+        gc.collect()
+        release_freed_memory()
 
     def __len__(self) -> int:
-        return len(self.items)
+        return int(self.items.shape[0])
 
     @property
     def sample_tokens(self) -> list[str]:
         """The "now" keyframe token of every item, in item order."""
-        return [scene["sample_tokens"][i] for scene, i in self.items]
+        return [str(t) for t in self.index.tokens[self.items]]
 
-    def reference_data(self, sample_token: str) -> str:
-        """The sample_data token whose ego pose defines a keyframe's ego frame (LIDAR_TOP, else CAM_FRONT)."""
-        data = self.tables.get("sample", sample_token)["data"]
-        for channel in (LIDAR_CHANNEL, self.config.cameras[0]):
-            if channel in data:
-                return data[channel]
-        raise NuScenesFormatError(f"{self.tables.table_dir / 'sample_data.json'}: keyframe {sample_token} has "
-                                  f"neither {LIDAR_CHANNEL} nor {self.config.cameras[0]}")
+    @property
+    def has_boxes(self) -> bool:
+        """Whether items carry ``future_boxes`` (``load_boxes`` and a sample_annotation table)."""
+        return self.index.boxes is not None
+
+    def label_file(self, index: int) -> Path:
+        """The Occ3D label file of item ``index``'s "now" keyframe."""
+        return Path(str(self.index.label_files[self.items[index]]))
 
     def __getitem__(self, index: int) -> Sample:
         if not 0 <= index < len(self.items):
             raise IndexError(f"OccDataset index {index} out of range [0, {len(self.items)})")
         cfg = self.config
-        tables = self.tables
-        scene, now = self.items[index]
-        tokens = scene["sample_tokens"]
-        hist = tokens[now - cfg.num_history + 1: now + 1]
-        fut = tokens[now + 1: now + 1 + cfg.num_future]
-        now_token = tokens[now]
-        ts_now = tables.get("sample", now_token)["timestamp"]
-        ego_now = tables.ego_pose_matrix(self.reference_data(now_token))
-        global_to_now = np.linalg.inv(ego_now)
+        ix = self.index
+        now = int(self.items[index])
+        hist = range(now - cfg.num_history + 1, now + 1)
+        fut = range(now + 1, now + 1 + cfg.num_future)
+        ts_now = int(ix.timestamps[now])
+        global_to_now = np.linalg.inv(ix.ref_ego[now])
 
         t_count, n_count = len(hist), len(cfg.cameras)
         out_h, out_w = cfg.image.image_size
         images = np.empty((t_count, n_count, out_h, out_w, 3), np.uint8)
         intrinsics = np.empty((t_count, n_count, 3, 3))
-        cam_to_ego = np.empty((t_count, n_count, 4, 4))
-        ego_to_current = np.empty((t_count, 4, 4))
-        frame_times = np.empty(t_count)
-        for ti, token in enumerate(hist):
-            ego_t = tables.ego_pose_matrix(self.reference_data(token))
-            ego_to_current[ti] = global_to_now @ ego_t
-            frame_times[ti] = (tables.get("sample", token)["timestamp"] - ts_now) * 1e-6
-            global_to_t = np.linalg.inv(ego_t)
-            for ni, channel in enumerate(cfg.cameras):
-                sd_token = tables.keyframe_data(token, channel)
-                sd = tables.get("sample_data", sd_token)
-                size = (int(sd.get("height", 900)), int(sd.get("width", 1600)))
-                images[ti, ni], tf = load_image(tables.sample_data_path(sd_token), size, cfg.image)
-                intrinsics[ti, ni] = tf.adjust_intrinsics(tables.camera_intrinsic(sd_token))
-                # camera -> ego at the camera's own time -> global -> ego at the frame's reference time.
-                cam_to_ego[ti, ni] = global_to_t @ tables.ego_pose_matrix(sd_token) @ tables.sensor_to_ego_matrix(sd_token)
+        ego_to_current = global_to_now @ ix.ref_ego[hist.start: hist.stop]
+        frame_times = (ix.timestamps[hist.start: hist.stop] - ts_now) * 1e-6
+        cam_to_ego = ix.cam_to_ref[hist.start: hist.stop]
+        for ti, f in enumerate(hist):
+            for ni in range(n_count):
+                size = (int(ix.image_hw[f, ni, 0]), int(ix.image_hw[f, ni, 1]))
+                images[ti, ni], tf = load_image(Path(str(ix.image_files[f, ni])), size, cfg.image)
+                intrinsics[ti, ni] = tf.adjust_intrinsics(ix.intrinsics[f, ni])
 
         ego_history = _planar(ego_to_current)
         ego_state = ego_state_from_history(ego_history, frame_times)
 
-        fut_rel = np.stack([global_to_now @ tables.ego_pose_matrix(self.reference_data(t)) for t in fut]) \
-            if fut else np.zeros((0, 4, 4))
-        future_waypoints = _planar(fut_rel) if fut else np.zeros((0, 3))
-        future_times = np.array([(tables.get("sample", t)["timestamp"] - ts_now) * 1e-6 for t in fut])
+        fut_rel = global_to_now @ ix.ref_ego[fut.start: fut.stop] if len(fut) else np.zeros((0, 4, 4))
+        future_waypoints = _planar(fut_rel) if len(fut) else np.zeros((0, 3))
+        future_times = (ix.timestamps[fut.start: fut.stop] - ts_now) * 1e-6
 
-        scene_name = scene["name"]
-        cur = load_labels(label_path(self.root, scene_name, now_token), cfg.grid)
-        fut_labels = [load_labels(label_path(self.root, scene_name, t), cfg.grid) for t in fut]
+        scene_name = str(ix.scene_names[ix.scene_of[now]])
+        cur = load_labels(Path(str(ix.label_files[now])), cfg.grid)
+        fut_labels = [load_labels(Path(str(ix.label_files[f])), cfg.grid) for f in fut]
         grid_shape = cfg.grid.shape
         future_labels = np.stack([lb.semantics for lb in fut_labels]) if fut else np.zeros((0, *grid_shape), np.uint8)
         future_mask = np.stack([lb.mask_camera for lb in fut_labels]) if fut else np.zeros((0, *grid_shape), bool)
 
         lidar = None
-        data = tables.get("sample", now_token)["data"]
-        if cfg.load_lidar and LIDAR_CHANNEL in data:
-            sd_token = data[LIDAR_CHANNEL]
-            pts = load_lidar_points(tables.sample_data_path(sd_token))[:, :3].astype(np.float64)
-            to_now = global_to_now @ tables.ego_pose_matrix(sd_token) @ tables.sensor_to_ego_matrix(sd_token)
+        if cfg.load_lidar and ix.lidar_files[now]:
+            pts = load_lidar_points(Path(str(ix.lidar_files[now])))[:, :3].astype(np.float64)
+            to_now = ix.lidar_to_ref[now]  # the reference frame of "now" is the current ego frame
             lidar = torch.from_numpy((pts @ to_now[:3, :3].T + to_now[:3, 3]).astype(np.float32))
+
+        future_boxes = None
+        if ix.boxes is not None:
+            future_boxes = torch.from_numpy(future_boxes_in(ix, fut, global_to_now).astype(np.float32))
 
         f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
         return Sample(
@@ -196,10 +216,42 @@ class OccDataset(Dataset):
             current_mask=torch.from_numpy(cur.mask_camera),
             lidar_points=lidar,
             scene_name=scene_name,
-            sample_token=now_token,
-            timestamp_us=int(ts_now),
+            sample_token=str(ix.tokens[now]),
+            timestamp_us=ts_now,
+            future_boxes=future_boxes,
         )
 
+
+def future_boxes_in(index: KeyframeIndex, future: range, global_to_now: np.ndarray) -> np.ndarray:
+    """[M, 6] (step k, x, y, yaw, length, width) of the agents' boxes at future keyframes, current ego frame.
+
+    Args:
+        index: the keyframe index (with boxes).
+        future: keyframe indices of the future steps k = 0 .. K-1.
+        global_to_now: [4, 4] global -> current ego.
+    """
+    rows = []
+    yaw_now = np.arctan2(global_to_now[1, 0], global_to_now[0, 0])
+    for k, f in enumerate(future):
+        b = index.boxes_of(f)
+        if not len(b):
+            continue
+        xy = b[:, :2] @ global_to_now[:2, :2].T + global_to_now[:2, 3]
+        yaw = _wrap(b[:, 2] + yaw_now)
+        rows.append(np.column_stack([np.full(len(b), k, np.float64), xy, yaw, b[:, 3], b[:, 4]]))
+    return np.concatenate(rows) if rows else np.zeros((0, 6))
+
+
+def release_freed_memory() -> None:
+    """Hand freed heap pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    trim = getattr(libc, "malloc_trim", None)
+    if trim is not None:
+        trim.argtypes = [ctypes.c_size_t]
+        trim(0)
 
 
 def ego_state_from_history(history: np.ndarray, times: np.ndarray) -> np.ndarray:
@@ -226,4 +278,4 @@ def ego_state_from_history(history: np.ndarray, times: np.ndarray) -> np.ndarray
     return out
 
 
-__all__ = ["DatasetConfig", "OccDataset", "ego_state_from_history", "load_lidar_points"]
+__all__ = ["DatasetConfig", "OccDataset", "ego_state_from_history", "load_lidar_points", "future_boxes_in"]

@@ -68,22 +68,37 @@ class NuScenesTables:
     Args:
         root: dataset root (the folder holding ``<version>/``, ``samples/``, ``sweeps/``, ``gts/``).
         version: e.g. ``"v1.0-trainval"``, ``"v1.0-mini"``, ``"v1.0-synth"``.
+        keyframes_only: keep only key-frame sample_data records and the ego poses they use (dropped
+            while parsing, so the 2.6M sweep records of trainval never sit in memory together);
+            sample_data prev/next may then name dropped records.
+        annotations: load category, attribute, visibility, instance and sample_annotation when present
+            (False skips them: training from occupancy labels needs no boxes).
 
     Raises:
         NuScenesFormatError: a required table is missing, is not valid JSON, lacks a field, or a
             token reference is dangling; the message names the file.
     """
 
-    def __init__(self, root: str | Path, version: str = "v1.0-trainval") -> None:
+    def __init__(self, root: str | Path, version: str = "v1.0-trainval", keyframes_only: bool = False,
+                 annotations: bool = True) -> None:
         self.root = Path(root)
         self.version = version
         self.table_dir = self.root / version
         if not self.table_dir.is_dir():
             raise NuScenesFormatError(f"nuScenes table folder {self.table_dir} does not exist")
         self.tables: dict[str, list[dict[str, Any]]] = {}
-        for name in REQUIRED_TABLES:
-            self.tables[name] = self._load_table(name, required=True)
+        keep: dict[str, Any] = {}
+        if keyframes_only:
+            keep["sample_data"] = lambda rec: "is_key_frame" not in rec or bool(rec["is_key_frame"])
+        for name in ("sample_data", *(n for n in REQUIRED_TABLES if n != "sample_data")):
+            if name == "ego_pose" and keyframes_only:
+                used = {sd.get("ego_pose_token") for sd in self.tables["sample_data"]}
+                keep["ego_pose"] = lambda rec, used=used: "token" not in rec or rec["token"] in used
+            self.tables[name] = self._load_table(name, required=True, keep=keep.get(name))
+        self.tables = {name: self.tables[name] for name in REQUIRED_TABLES}
         for name in OPTIONAL_TABLES:
+            if name != "map" and not annotations:
+                continue
             if (self.table_dir / f"{name}.json").exists():
                 self.tables[name] = self._load_table(name, required=False)
         self._index: dict[str, dict[str, dict[str, Any]]] = {
@@ -92,17 +107,21 @@ class NuScenesTables:
         self._rebuild_devkit_indexes()
 
     # ----------------------------------------------------------------------------------------- loading
-    def _load_table(self, name: str, required: bool) -> list[dict[str, Any]]:
+    def _load_table(self, name: str, required: bool, keep: Any = None) -> list[dict[str, Any]]:
+        """Parse one table; ``keep(record) -> bool`` drops records while parsing (None keeps all)."""
         path = self.table_dir / f"{name}.json"
         if not path.exists():
             raise NuScenesFormatError(f"nuScenes table {path} is missing")
+        hook = None if keep is None else (lambda rec: rec if keep(rec) else None)
         try:
             with open(path, encoding="utf-8") as f:
-                records = json.load(f)
+                records = json.load(f, object_hook=hook)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise NuScenesFormatError(f"nuScenes table {path} is not valid JSON: {exc}") from exc
         if not isinstance(records, list):
             raise NuScenesFormatError(f"nuScenes table {path} must hold a JSON list of records")
+        if keep is not None:
+            records = [rec for rec in records if rec is not None]
         needed = _REQUIRED_FIELDS.get(name, ("token",))
         for i, rec in enumerate(records):
             if not isinstance(rec, dict):

@@ -4,7 +4,11 @@ Layout: ``<root>/gts/<scene_name>/<sample_token>/labels.npz`` with keys ``semant
 ``mask_camera``, each uint8 [200, 200, 16] in axis order (x, y, z), in the ego frame at the keyframe's
 LIDAR_TOP timestamp. Voxel [i, j, k] has its centre at
 (x_min + (i + 0.5) v, y_min + (j + 0.5) v, z_min + (k + 0.5) v) (see ``GridConfig``).
-``<root>/annotations.json`` (Occ3D) holds ``train_split``, ``val_split`` and ``scene_infos``.
+``<root>/annotations.json`` (Occ3D) holds ``train_split``, ``val_split`` and ``scene_infos``
+(``scene_infos[scene][token]['gt_path']`` names each keyframe's label file, relative to the Occ3D root).
+
+Occ3D-nuScenes ships as its own folder (``gts/``, ``annotations.json``, ``imgs/``); the tools take it
+as ``--occ3d-root`` (default: the nuScenes root, for a copy with ``gts/`` inside it).
 """
 
 from __future__ import annotations
@@ -105,6 +109,65 @@ def save_labels(path: str | Path, labels: Occ3DLabels) -> None:
     os.replace(tmp, path)
 
 
+def resolve_gt_path(root: str | Path, gt_path: str) -> Path:
+    """The label file that an ``annotations.json`` ``gt_path`` names, under the Occ3D ``root``.
+
+    A relative path is taken from ``root`` (a leading ``./`` dropped); a path naming a folder gets
+    ``labels.npz`` appended; a path with a foreign prefix (``data/occ3d/gts/...``) that does not exist
+    under ``root`` is retried from its ``gts/`` part.
+    """
+    root = Path(root)
+    raw = Path(gt_path)
+    path = raw if raw.is_absolute() else root / Path(*[p for p in raw.parts if p != "."])
+    if path.suffix != ".npz":
+        path = path / "labels.npz"
+    if not path.is_file() and "gts" in path.parts:
+        parts = path.parts
+        tail = root.joinpath(*parts[len(parts) - 1 - parts[::-1].index("gts"):])
+        if tail.is_file():
+            return tail
+    return path
+
+
+@dataclass(frozen=True)
+class Occ3DAnnotations:
+    """What the project reads from an Occ3D ``annotations.json``.
+
+    Attributes:
+        splits: {"train": [scene names], "val": [...]}.
+        gt_paths: {(scene name, sample token): gt_path as written}; empty when the file has none.
+    """
+
+    splits: dict[str, list[str]]
+    gt_paths: dict[tuple[str, str], str]
+
+
+def load_annotations(path: str | Path) -> Occ3DAnnotations:
+    """Read the splits and every frame's ``gt_path`` of an Occ3D ``annotations.json`` (parsed once).
+
+    Raises:
+        Occ3DFormatError: not JSON, splits missing, or ``scene_infos`` not a mapping of mappings.
+    """
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            ann = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
+    splits = _splits_of(ann, path)
+    gt_paths: dict[tuple[str, str], str] = {}
+    infos = ann.get("scene_infos", {}) if isinstance(ann, dict) else {}
+    if not isinstance(infos, dict):
+        raise Occ3DFormatError(f"Occ3D annotations {path}: 'scene_infos' must map scene names to frames")
+    for scene, frames in infos.items():
+        if not isinstance(frames, dict):
+            raise Occ3DFormatError(f"Occ3D annotations {path}: scene_infos[{scene!r}] must map tokens to frames")
+        for token, frame in frames.items():
+            if isinstance(frame, dict) and isinstance(frame.get("gt_path"), str):
+                gt_paths[(scene, token)] = frame["gt_path"]
+    return Occ3DAnnotations(splits, gt_paths)
+
+
 def voxel_centres(grid: GridConfig = OCC3D_GRID) -> np.ndarray:
     """[X, Y, Z, 3] float64 voxel-centre coordinates in the ego frame, metres."""
     axes = [lo + (np.arange(n) + 0.5) * grid.voxel_size
@@ -129,6 +192,10 @@ def load_annotation_splits(path: str | Path) -> dict[str, list[str]]:
             ann = json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
+    return _splits_of(ann, path)
+
+
+def _splits_of(ann: object, path: Path) -> dict[str, list[str]]:
     out = {}
     for split, key in (("train", "train_split"), ("val", "val_split")):
         names = ann.get(key) if isinstance(ann, dict) else None
@@ -140,5 +207,6 @@ def load_annotation_splits(path: str | Path) -> dict[str, list[str]]:
 
 __all__ = [
     "LABEL_KEYS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
-    "voxel_centres", "empty_labels", "load_annotation_splits",
+    "voxel_centres", "empty_labels", "load_annotation_splits", "load_annotations", "Occ3DAnnotations",
+    "resolve_gt_path",
 ]

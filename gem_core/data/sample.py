@@ -51,6 +51,9 @@ class Sample:
         scene_name: the nuScenes scene name.
         sample_token: the newest keyframe's ``sample`` token.
         timestamp_us: the newest keyframe's timestamp, microseconds.
+        future_boxes: [M, 6] float32 (step k, x, y, yaw, length, width) of the GT agents' boxes
+            (vehicles, pedestrians) at future step k, in the *current* ego frame (m, rad), or None when
+            the dataset has no boxes (``DatasetConfig.load_boxes``, sample_annotation).
     """
 
     images: Tensor
@@ -70,6 +73,7 @@ class Sample:
     scene_name: str
     sample_token: str
     timestamp_us: int
+    future_boxes: Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.images.dim() != 5 or self.images.shape[2] != 3:
@@ -91,13 +95,16 @@ class Sample:
                 raise ValueError(f"Sample.{name} must have shape {shape}, got {got}")
         if self.lidar_points is not None and (self.lidar_points.dim() != 2 or self.lidar_points.shape[1] != 3):
             raise ValueError(f"Sample.lidar_points must be [P, 3] or None, got {tuple(self.lidar_points.shape)}")
+        if self.future_boxes is not None and (self.future_boxes.dim() != 2 or self.future_boxes.shape[1] != 6):
+            raise ValueError(f"Sample.future_boxes must be [M, 6] or None, got {tuple(self.future_boxes.shape)}")
 
 
 @dataclass
 class Batch:
     """`Sample` fields with a leading batch dimension B (tensors stacked; strings and clouds in lists).
 
-    ``lidar_points`` is a list of B tensors [P_b, 3] (or None entries): clouds differ in size.
+    ``lidar_points`` is a list of B tensors [P_b, 3] (or None entries): clouds differ in size; so is
+    ``future_boxes`` ([M_b, 6] each, see `Sample`).
     """
 
     images: Tensor            # [B, T, N, 3, H, W]
@@ -117,6 +124,7 @@ class Batch:
     scene_name: list[str]
     sample_token: list[str]
     timestamp_us: list[int]
+    future_boxes: list[Tensor | None] | None = None
 
     @property
     def batch_size(self) -> int:
@@ -127,14 +135,16 @@ class Batch:
         moved = {name: getattr(self, name).to(device, non_blocking=non_blocking) for name in _TENSOR_FIELDS}
         clouds = [None if p is None else p.to(device, non_blocking=non_blocking) for p in self.lidar_points]
         return Batch(**moved, lidar_points=clouds, scene_name=list(self.scene_name),
-                     sample_token=list(self.sample_token), timestamp_us=list(self.timestamp_us))
+                     sample_token=list(self.sample_token), timestamp_us=list(self.timestamp_us),
+                     future_boxes=self.future_boxes)
 
     def pin_memory(self) -> Batch:
         """Pinned-memory copy (called by torch's DataLoader when ``pin_memory=True``)."""
         pinned = {name: getattr(self, name).pin_memory() for name in _TENSOR_FIELDS}
         clouds = [None if p is None else p.pin_memory() for p in self.lidar_points]
         return Batch(**pinned, lidar_points=clouds, scene_name=list(self.scene_name),
-                     sample_token=list(self.sample_token), timestamp_us=list(self.timestamp_us))
+                     sample_token=list(self.sample_token), timestamp_us=list(self.timestamp_us),
+                     future_boxes=self.future_boxes)
 
 
 def collate_samples(samples: list[Sample]) -> Batch:
@@ -158,6 +168,7 @@ def collate_samples(samples: list[Sample]) -> Batch:
         scene_name=[s.scene_name for s in samples],
         sample_token=[s.sample_token for s in samples],
         timestamp_us=[int(s.timestamp_us) for s in samples],
+        future_boxes=[s.future_boxes for s in samples] if any(s.future_boxes is not None for s in samples) else None,
     )
 
 

@@ -65,15 +65,17 @@ def load_split_file(path: str | Path) -> dict[str, list[str]]:
 
 
 def resolve_split(root: str | Path, version: str, split: str, available: Sequence[str],
-                  split_file: str | Path | None = None) -> list[str]:
+                  split_file: str | Path | None = None,
+                  annotation_splits: dict[str, list[str]] | None = None) -> list[str]:
     """Scene names of ``split`` ("train", "val", "mini_train", "mini_val" or "all"), kept in table order.
 
     Args:
-        root: dataset root (where ``annotations.json`` may lie).
+        root: the Occ3D root (where ``annotations.json`` may lie).
         version: table version, e.g. "v1.0-trainval".
         split: the split's name.
         available: scene names present in the version's scene table (table order).
         split_file: optional explicit split file (takes precedence).
+        annotation_splits: the splits of ``<root>/annotations.json`` when the caller already parsed it.
 
     Raises:
         ValueError: unknown split, no source for it, or a listed scene missing from the tables.
@@ -88,6 +90,8 @@ def resolve_split(root: str | Path, version: str, split: str, available: Sequenc
         ann = Path(root) / "annotations.json"
         if split_file is not None:
             names, source = load_split_file(split_file)[split], str(split_file)
+        elif annotation_splits is not None:
+            names, source = list(annotation_splits[split]), str(ann)
         elif ann.is_file():
             names, source = load_annotation_splits(ann)[split], str(ann)
         elif version == "v1.0-mini":
@@ -95,8 +99,8 @@ def resolve_split(root: str | Path, version: str, split: str, available: Sequenc
             source = "the official nuScenes mini split"
         else:
             raise ValueError(
-                f"no scene split for {version!r} split {split!r}: put Occ3D's annotations.json in {root}, "
-                "pass a split file, or use split='all'")
+                f"no scene split for {version!r} split {split!r}: put Occ3D's annotations.json in {root} "
+                "(or pass --occ3d-root), pass a split file, or use split='all'")
     else:
         raise ValueError(f"unknown split {split!r}: use 'train', 'val', 'mini_train', 'mini_val' or 'all'")
     # A split list may name scenes this copy lacks (a partial download, the mini tables with Occ3D's
