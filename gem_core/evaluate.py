@@ -4,7 +4,8 @@ Two modes:
 
 * ``--data ROOT --checkpoint CKPT``: run a trained GEM over a split, splat its world at the 6 future
   times (0.5 ... 3 s) on the Occ3D grid, take the arg-max class per voxel, and score occupancy
-  (mIoU, geometry IoU) and the plan (L2, occupancy-based collision). Baselines (``--baseline``):
+  (mIoU, geometry IoU) and the plan (L2; collision both occupancy-based and, where the tables hold
+  sample_annotation, box-based as the paper's Table 2). Baselines (``--baseline``):
   ``motion-off`` = the same model with every velocity zeroed (primitives static in the ego frame);
   ``copy-last`` = the last observed ground truth (``current_labels``) copied to every future step
   (no plan; planning is not scored). These need no separate tool.
@@ -25,7 +26,8 @@ Two modes:
 The camera mask (``mask_camera`` of each future GT) is ON by default, as in the official Occ3D protocol
 (and OccWorld's forecasting evaluation); ``--no-camera-mask`` scores every voxel. Collision rates are
 the occupancy-based variant of :mod:`gem_core.metrics` (no GT boxes here): not directly comparable to
-box-based numbers in papers. ``--json FILE`` (``-`` = stdout) writes the scores for machines.
+box-based numbers in papers; in model mode the box-based rate (GT agent boxes from sample_annotation,
+OccWorld's denominator: all samples) is reported beside it. ``--json FILE`` (``-`` = stdout) writes the scores for machines.
 """
 
 from __future__ import annotations
@@ -110,7 +112,14 @@ class EvalReport:
                 "collision_stp3": hs(p.collision()), "collision_single": hs(p.collision_single()),
                 "l2_per_step": p.l2_per_step(), "collision_per_step": p.collision_per_step(),
                 "collision_variant": "occupancy (ego box vs GT dynamic-class voxels)",
+                "collision_denominator": "samples whose GT path does not collide at that step (occupancy)",
+                "collision_box_stp3": None, "collision_box_single": None, "collision_box_per_step": None,
+                "collision_box_denominator": "all samples (OccWorld); hits where the GT path collides not counted",
             }
+            if p.box_count.sum() > 0:
+                out["planning"].update({"collision_box_stp3": hs(p.box_collision()),
+                                        "collision_box_single": hs(p.box_collision_single()),
+                                        "collision_box_per_step": p.box_collision_per_step()})
         return clean(out)
 
 
@@ -147,7 +156,22 @@ def format_tables(report: dict[str, Any]) -> str:
             lines.append(f"{(name + ' (' + label + ')')[:24]:<24} | "
                          + " ".join(_fmt(plan[l2k][k], 1.0) for k in ("1s", "2s", "3s", "avg")) + "   | "
                          + " ".join(_fmt(plan[colk][k]) for k in ("1s", "2s", "3s", "avg")))
+        lines.append(f"  occupancy collision denominator: {plan.get('collision_denominator', '')}")
+        lines += _box_collision_lines(plan, name)
     return "\n".join(lines)
+
+
+def _box_collision_lines(plan: dict[str, Any], name: str) -> list[str]:
+    """The box-based collision rows of Table 2 (GT agent boxes), or a line saying why there are none."""
+    if not plan.get("collision_box_stp3"):
+        return ["Collision (box-based): not scored (no GT agent boxes: needs sample_annotation, model mode)"]
+    lines = [f"Collision (box-based, GT agent boxes; denominator: {plan['collision_box_denominator']})",
+             f"{'Method':<24} | {'Collision (%)':^31}",
+             f"{'':<24} | {'1s':>6} {'2s':>6} {'3s':>6} {'Avg':>6}"]
+    for label, key in (("ST-P3", "collision_box_stp3"), ("single", "collision_box_single")):
+        lines.append(f"{(name + ' (' + label + ')')[:24]:<24} | "
+                     + " ".join(_fmt(plan[key][k]) for k in ("1s", "2s", "3s", "avg")))
+    return lines
 
 
 # --- model mode ------------------------------------------------------------------------------------
@@ -208,6 +232,9 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
             if plan is None:
                 plan = PlanningMetrics(k)
             plan.update(out.waypoints, batch.future_waypoints, labels, grid)
+            if batch.future_boxes is not None:
+                plan.update_boxes(out.waypoints, batch.future_waypoints,
+                                  [b if b is not None else torch.zeros(0, 6) for b in batch.future_boxes])
         occ.update(pred, labels, mask)
         present.update(pred_now, cur, cur_mask, step=0)
         n += batch.batch_size
@@ -369,6 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gem-eval", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", help="dataset root (model mode)")
+    p.add_argument("--occ3d-root", help="Occ3D-nuScenes folder (gts/, annotations.json): the labels in model mode "
+                   "(default: --data); the same as --gt in file mode")
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes table folder (model mode)")
     p.add_argument("--split", default="val", help="split to evaluate (model mode)")
     p.add_argument("--checkpoint", help="GEM checkpoint (model mode; not needed for --baseline copy-last)")
@@ -390,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     camera_mask = not args.no_camera_mask
+    if args.pred and not args.gt and args.occ3d_root:
+        args.gt = args.occ3d_root  # in file mode the Occ3D root is the GT root
     if args.pred or args.gt:
         if not (args.pred and args.gt):
             parser.error("file mode needs both --pred and --gt")
@@ -432,8 +463,9 @@ def _evaluate_from_args(args: argparse.Namespace, parser: argparse.ArgumentParse
         cfg = PRESETS[args.preset] if args.preset else SMALL
     ds_cfg = DatasetConfig(image=ImageConfig(image_size=tuple(cfg.image_size)), num_history=cfg.num_history,
                            num_future=cfg.num_waypoints, cameras=CAMERA_CHANNELS[: cfg.num_cameras],
-                           load_lidar=cfg.anchor_init == "lidar")
-    dataset = OccDataset(args.data, version=args.version, split=args.split, config=ds_cfg)
+                           load_lidar=cfg.anchor_init == "lidar", load_boxes=True)
+    dataset = OccDataset(args.data, version=args.version, split=args.split, config=ds_cfg,
+                         occ3d_root=args.occ3d_root)
     if args.samples is not None:
         dataset = Subset(dataset, list(range(min(args.samples, len(dataset)))))
     return evaluate_model(model, dataset, baseline=args.baseline, camera_mask=camera_mask, device=args.device,

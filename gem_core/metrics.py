@@ -16,6 +16,12 @@ Planning (ST-P3 convention, as OccWorld's ``metric_stp3.py``; and the per-step "
       waypoint, oriented along the path heading) against the occupied dynamic-class voxels of the GT
       occupancy at that step. Steps where the GT trajectory itself collides are excluded. Numbers are
       therefore not comparable one-to-one with box-based collision rates in papers.
+    * box-based collision (:func:`box_collisions`, the paper's Table 2, OccWorld and ST-P3): the same
+      ego box against the GT agents' boxes (vehicles and pedestrians from sample_annotation) at that
+      step, both rasterised on a 200 × 200 BEV grid of 0.5 m cells (±50 m; a cell belongs to a box when
+      its centre lies inside it); a step where the GT path itself collides is not a hit, and the rate
+      divides by *all* samples (OccWorld's denominator). The occupancy variant divides by the samples
+      whose GT path does not collide at that step; reports name both denominators.
 """
 
 from __future__ import annotations
@@ -45,6 +51,9 @@ __all__ = [
     "path_headings",
     "ego_box_corners",
     "occupancy_collisions",
+    "box_collisions",
+    "BEV_CELL",
+    "BEV_HALF_EXTENT",
     "PlanningMetrics",
 ]
 
@@ -52,6 +61,8 @@ HORIZON_STEPS: tuple[int, int, int] = (1, 3, 5)  # 0-based future step indices o
 EGO_LENGTH: float = 4.084  # m
 EGO_WIDTH: float = 1.85    # m
 EGO_CENTER_OFFSET: float = 0.5  # m, box centre ahead of the waypoint along the heading
+BEV_CELL: float = 0.5           # m, cell of the box-based collision raster
+BEV_HALF_EXTENT: float = 50.0   # m, the raster covers [-50, 50) m in x and y
 
 
 class HorizonScores(NamedTuple):
@@ -268,6 +279,70 @@ def occupancy_collisions(
     return out
 
 
+def _inside_box(points: Tensor, centre: Tensor, yaw: Tensor, length: Tensor, width: Tensor) -> Tensor:
+    """points [P, 2] inside boxes (centre [M, 2], yaw/length/width [M]) -> [M, P] bool (edges inclusive)."""
+    d = points[None, :, :] - centre[:, None, :]
+    c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+    along = d[..., 0] * c + d[..., 1] * s
+    across = -d[..., 0] * s + d[..., 1] * c
+    return (along.abs() <= length[:, None] / 2) & (across.abs() <= width[:, None] / 2)
+
+
+def _ego_cells(centre: Tensor, heading: Tensor) -> Tensor:
+    """Centres [C, 2] of the BEV cells whose centre lies inside the ego box at ``centre`` [2], ``heading`` []."""
+    r = math.hypot(EGO_LENGTH, EGO_WIDTH) / 2
+    lo = torch.floor((centre - r + BEV_HALF_EXTENT) / BEV_CELL)
+    hi = torch.floor((centre + r + BEV_HALF_EXTENT) / BEV_CELL)
+    n_cells = int(round(2 * BEV_HALF_EXTENT / BEV_CELL))
+    lo, hi = lo.clamp(0, n_cells - 1), hi.clamp(0, n_cells - 1)
+    ii = torch.arange(int(lo[0]), int(hi[0]) + 1, dtype=torch.float64)
+    jj = torch.arange(int(lo[1]), int(hi[1]) + 1, dtype=torch.float64)
+    grid = torch.stack(torch.meshgrid(ii, jj, indexing="ij"), -1).reshape(-1, 2)
+    pts = -BEV_HALF_EXTENT + (grid + 0.5) * BEV_CELL
+    inside = _inside_box(pts, centre[None], heading[None], pts.new_tensor([EGO_LENGTH]), pts.new_tensor([EGO_WIDTH]))[0]
+    return pts[inside]
+
+
+def box_collisions(waypoints: Tensor, boxes: list[Tensor], headings: Tensor | None = None) -> Tensor:
+    """Box-based collision test of an ego path against the GT agents' boxes (OccWorld / ST-P3).
+
+    At step k the ego box (1.85 m × 4.084 m, centre 0.5 m ahead of waypoint k along the heading) and
+    the agents' boxes of step k are rasterised on the BEV grid (0.5 m cells, ±50 m; a cell is covered
+    when its centre lies inside); a collision is a cell covered by both.
+
+    Args:
+        waypoints: [B, K, 2] metres, current ego frame.
+        boxes: B tensors [M_b, 6] (step k, x, y, yaw, length, width) of the agents in the current ego
+            frame (``Sample.future_boxes``).
+        headings: [B, K] radians; None = :func:`path_headings` of the path.
+
+    Returns:
+        [B, K] bool, True = collision.
+    """
+    if waypoints.dim() != 3 or waypoints.shape[-1] < 2 or len(boxes) != waypoints.shape[0]:
+        raise ValueError(f"waypoints must be [B, K, 2] with one box tensor per sample, got {tuple(waypoints.shape)} "
+                         f"and {len(boxes)} box tensors")
+    if headings is None:
+        headings = path_headings(waypoints[..., :2])
+    wp = waypoints[..., :2].detach().double().cpu()
+    hd = headings.detach().double().cpu()
+    fwd = torch.stack([torch.cos(hd), torch.sin(hd)], -1)
+    centres = wp + EGO_CENTER_OFFSET * fwd
+    out = torch.zeros(wp.shape[:2], dtype=torch.bool)
+    for b, bx in enumerate(boxes):
+        bx = bx.detach().double().cpu()
+        if bx.dim() != 2 or bx.shape[1] != 6:
+            raise ValueError(f"boxes[{b}] must be [M, 6] (step, x, y, yaw, length, width), got {tuple(bx.shape)}")
+        for k in range(wp.shape[1]):
+            at_k = bx[bx[:, 0].round() == k]
+            if not len(at_k):
+                continue
+            cells = _ego_cells(centres[b, k], hd[b, k])
+            if len(cells):
+                out[b, k] = bool(_inside_box(cells, at_k[:, 1:3], at_k[:, 3], at_k[:, 4], at_k[:, 5]).any())
+    return out
+
+
 class PlanningMetrics:
     """Accumulates planning L2 and occupancy-based collisions per future step.
 
@@ -281,6 +356,9 @@ class PlanningMetrics:
         self.l2_count = torch.zeros(num_steps, dtype=torch.float64)
         self.collisions = torch.zeros(num_steps, dtype=torch.float64)
         self.collision_count = torch.zeros(num_steps, dtype=torch.float64)
+        # Box-based (OccWorld): hits where the GT path is clear, over all samples with boxes.
+        self.box_hits = torch.zeros(num_steps, dtype=torch.float64)
+        self.box_count = torch.zeros(num_steps, dtype=torch.float64)
 
     def update(self, pred: Tensor, gt: Tensor, labels: Tensor | None = None, grid: GridConfig = OCC3D_GRID,
                valid: Tensor | None = None) -> None:
@@ -305,6 +383,34 @@ class PlanningMetrics:
             counted = v & ~gt_hit
             self.collisions += (pred_hit & counted).sum(0)
             self.collision_count += counted.sum(0)
+
+    def update_boxes(self, pred: Tensor, gt: Tensor, boxes: list[Tensor], valid: Tensor | None = None) -> None:
+        """Add a batch to the box-based collision rate.
+
+        Args:
+            pred: [B, K, 2] planned waypoints, metres; gt: [B, K, 2|3] ground-truth waypoints.
+            boxes: B tensors [M_b, 6] of GT agent boxes (``Sample.future_boxes``).
+            valid: [B, K] bool, steps that exist; None = all.
+        """
+        if pred.shape[1] != self.num_steps:
+            raise ValueError(f"expected {self.num_steps} waypoints, got pred {tuple(pred.shape)}")
+        v = torch.ones(pred.shape[:2], dtype=torch.bool) if valid is None else valid.bool().cpu()
+        pred_hit = box_collisions(pred[..., :2], boxes)
+        gt_hit = box_collisions(gt[..., :2], boxes)
+        self.box_hits += (pred_hit & ~gt_hit & v).sum(0)
+        self.box_count += v.sum(0)
+
+    def box_collision_per_step(self) -> list[float]:
+        """Box-based collision rate at each step [K]: hits / all samples (NaN without samples)."""
+        return (self.box_hits / self.box_count).tolist()
+
+    def box_collision(self) -> HorizonScores:
+        """Box-based collision rate at 1/2/3 s, ST-P3 convention."""
+        return self._stp3(self.box_collision_per_step())
+
+    def box_collision_single(self) -> HorizonScores:
+        """Box-based collision rate at 1/2/3 s, per-step convention."""
+        return at_horizons(self.box_collision_per_step())
 
     def l2_per_step(self) -> list[float]:
         """Mean L2 at each step [K] (metres)."""
