@@ -11,6 +11,7 @@ downloaded). ``fc`` is kept only so that such a file matches strictly; the forwa
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -143,7 +144,11 @@ class ResNet(nn.Module):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"ResNet weights file {path} does not exist")
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except (RuntimeError, EOFError, OSError, pickle.UnpicklingError) as exc:
+            raise ValueError(f"{path} is not a torch state-dict file ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''})") from exc
         if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
             state = state["state_dict"]
         if not isinstance(state, dict):

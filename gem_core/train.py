@@ -87,6 +87,9 @@ class RunOptions:
         encoder_precision: "float32" (default) or "bfloat16": mixed precision for the image encoder only
             (ResNet + FPN under autocast, float32 weights, gradients and features; see
             ``ImageEncoder.set_training_dtype``) — a faster CPU step where the CPU has AMX.
+        occ3d_root: the Occ3D-nuScenes folder (gts/, annotations.json); None = ``data``.
+        backbone_weights: a torchvision-format ResNet state dict (ImageNet) loaded into the image
+            backbone before training (strict keys; ignored when resuming); None = Kaiming init.
     """
 
     data: str
@@ -106,6 +109,8 @@ class RunOptions:
     ddp: bool = False
     progress: bool = True
     encoder_precision: str = "float32"
+    occ3d_root: str | None = None
+    backbone_weights: str | None = None
 
 
 @dataclass
@@ -264,7 +269,8 @@ def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
         load_lidar=model_cfg.anchor_init == "lidar",
         grid=options.label_grid,
     )
-    dataset = OccDataset(options.data, version=options.version, split=options.split, config=ds_cfg)
+    dataset = OccDataset(options.data, version=options.version, split=options.split, config=ds_cfg,
+                         occ3d_root=options.occ3d_root)
     if len(dataset) == 0:
         raise ValueError(f"dataset {options.data} ({options.version}, split {options.split!r}) has no samples")
     if options.samples is not None:
@@ -365,6 +371,11 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
         dataset = build_dataset(options, model_cfg)
 
     model = GEM(model_cfg).to(device)
+    if options.backbone_weights and not options.resume:
+        model.encoder.resnet.load_pretrained(options.backbone_weights)
+        if rank == 0:
+            print(f"gem-train: image backbone ResNet-{model_cfg.backbone_depth} from {options.backbone_weights}",
+                  file=sys.stderr)
     if options.encoder_precision != "float32":
         from gem_core.backbone import encoder_inference_dtype
 
@@ -495,6 +506,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gem-train", description="Train GEM on Occ3D-nuScenes or a gem-synth dataset.")
     p.add_argument("--data", required=True, help="dataset root (nuScenes tables, samples/, gts/)")
+    p.add_argument("--occ3d-root", help="Occ3D-nuScenes folder (gts/, annotations.json; default: --data)")
+    p.add_argument("--backbone-weights", metavar="PATH",
+                   help="torchvision ResNet state dict (e.g. resnet50-0676ba61.pth) to start the image backbone from")
     p.add_argument("--version", default="v1.0-trainval", help="nuScenes table folder (v1.0-trainval, v1.0-mini, ...)")
     p.add_argument("--split", default="train", help="dataset split (train, val, mini_train, all, ...)")
     p.add_argument("--preset", default="SMALL", choices=sorted(PRESETS), help="model preset")
@@ -539,6 +553,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ddp", action="store_true", help="use a process group even with WORLD_SIZE=1 (smoke tests)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
+
+
+def backbone_weights_error(path: str, depth: int) -> str | None:
+    """Why ``path`` cannot start a ResNet-``depth`` backbone (one sentence), or None when it can."""
+    from gem_core.backbone import ResNet
+
+    try:
+        ResNet(depth).load_pretrained(path)
+    except (FileNotFoundError, ValueError) as exc:
+        return str(exc)
+    return None
 
 
 def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig]:
@@ -590,7 +615,13 @@ def main(argv: list[str] | None = None) -> int:
         checkpoint_every=args.checkpoint_every, history_grad=not args.no_history_grad, ddp=args.ddp,
         encoder_precision=args.encoder_precision,
         progress=not args.no_progress,
+        occ3d_root=args.occ3d_root, backbone_weights=args.backbone_weights,
     )
+    if args.backbone_weights:
+        error = backbone_weights_error(args.backbone_weights, model_cfg.backbone_depth)
+        if error:
+            print(f"gem-train: error: --backbone-weights {error}", file=sys.stderr)
+            return 2
     dataset = None
     if args.class_weights == "balanced":
         dataset = build_dataset(options, model_cfg)
