@@ -41,7 +41,7 @@ from bags.topics import (BASE_FRAME, LIDAR_CHANNEL, LIDAR_TOPIC, OCC3D_GT_TOPIC,
 from gem_core.classes import FREE
 from gem_core.config import OCC3D_GRID
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
-from gem_core.data.occ3d import Occ3DFormatError, load_labels, voxel_centres
+from gem_core.data.occ3d import Occ3DFormatError, Occ3DLocator, load_labels, voxel_centres
 
 CONVERTER_VERSION = "1"
 
@@ -226,14 +226,17 @@ def _static_tf(streams: SceneStreams) -> Any:
                          for ch, ex in sorted(streams.extrinsics.items())])
 
 
-def convert_scene(tables: NuScenesTables, scene_name: str, out_dir: Path, opts: ConvertOptions) -> Path:
+def convert_scene(tables: NuScenesTables, scene_name: str, out_dir: Path, opts: ConvertOptions,
+                  occ3d: Occ3DLocator | None = None) -> Path:
     """Write the bag of one scene to ``out_dir/<scene_name>`` (atomically) and return its path.
+
+    ``occ3d``: where the Occ3D labels are (None = ``gts/`` inside the nuScenes root).
 
     Raises:
         ConversionError / NuScenesFormatError: bad input; no bag is left behind.
         FileExistsError: the bag exists and ``opts.overwrite`` is false.
     """
-    streams = gather_scene(tables, scene_name)
+    streams = gather_scene(tables, scene_name, occ3d)
     events = _camera_events(streams, opts) + _ego_events(streams) + _lidar_events(streams) + _occ3d_events(streams)
     events.sort(key=lambda e: (e[0], e[1]))
     with AtomicBagWriter(out_dir, scene_name, opts.storage, opts.overwrite) as writer:
@@ -267,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dataroot", type=Path, help="nuScenes root (holds <version>/, samples/, sweeps/, gts/)")
     p.add_argument("--version", default="v1.0-trainval", help="table folder, e.g. v1.0-mini (default %(default)s)")
     p.add_argument("--out", type=Path, required=True, help="output folder; one bag folder per scene")
+    p.add_argument("--occ3d-root", type=Path, help="Occ3D-nuScenes folder (gts/, annotations.json) for "
+                   "/occ3d/ground_truth (default: the dataroot)")
     p.add_argument("--scenes", nargs="+", metavar="NAME", help="scene names to convert (default: all)")
     p.add_argument("--storage", choices=sorted(STORAGE_PLUGINS), default="mcap", help="rosbag2 storage plugin")
     p.add_argument("--raw-images", action="store_true", help="write decoded sensor_msgs/Image bgr8")
@@ -280,13 +285,14 @@ def main(argv: list[str] | None = None) -> int:
     opts = ConvertOptions(storage=args.storage, raw_images=args.raw_images, overwrite=args.overwrite,
                           progress=not args.quiet)
     try:
+        occ3d = Occ3DLocator(args.occ3d_root or args.dataroot)
         tables = NuScenesTables(args.dataroot, args.version)
         names = select_scenes(tables, args.scenes)
         for name in tqdm(names, desc="scenes", unit="scene", disable=opts.progress is False or len(names) < 2):
             t0 = time.perf_counter()
-            path = convert_scene(tables, name, args.out, opts)
+            path = convert_scene(tables, name, args.out, opts, occ3d)
             print(f"{path}  ({time.perf_counter() - t0:.1f} s)", flush=True)
-    except (ConversionError, NuScenesFormatError, FileExistsError) as exc:
+    except (ConversionError, NuScenesFormatError, Occ3DFormatError, FileExistsError, FileNotFoundError) as exc:
         print(f"gem-nuscenes-to-bag: error: {exc}", file=sys.stderr)
         return 1
     return 0

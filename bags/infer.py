@@ -31,6 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import yaml
 from rosbags.highlevel import AnyReader
 from tqdm import tqdm
 
@@ -45,6 +46,7 @@ from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
+from gem_core.data.occ3d import Occ3DLocator, load_labels
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_ros.errors import InputRejected, RejectReason
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
@@ -323,9 +325,45 @@ def future_ground_truth(ctx: BagContext, now: int, dt: float) -> list[tuple[np.n
     return out
 
 
+def bag_scene_name(bag: Path) -> str:
+    """The nuScenes scene a converted bag holds (metadata ``gem.scene_name``; else the bag folder's name)."""
+    try:
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text(encoding="utf-8"))
+        name = meta["rosbag2_bagfile_information"].get("custom_data", {}).get("gem.scene_name")
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        name = None
+    return str(name) if name else bag.name
+
+
+def occ3d_ground_truth(occ3d: Occ3DLocator, scene: str, grid: GridConfig = OCC3D_GRID
+                       ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """stamp ns -> (semantics, camera mask) of a scene's keyframes, read from an Occ3D folder.
+
+    Stamps are the keyframe timestamps of ``annotations.json`` (the keyframe's LIDAR_TOP time, where the
+    converter stamps ``/occ3d/ground_truth``).
+
+    Raises:
+        BagInputError: the folder has no annotations.json, or no frame of the scene.
+    """
+    if occ3d.annotations is None:
+        raise BagInputError(f"--occ3d-root {occ3d.root} has no annotations.json (needed for the keyframe times)")
+    frames = occ3d.annotations.scene_frames(scene)
+    if not frames:
+        raise BagInputError(f"{occ3d.root / 'annotations.json'} has no timestamped frame of scene {scene!r}")
+    out = {}
+    for token, ts_us in frames:
+        labels = load_labels(occ3d.label_file(scene, token), grid)
+        out[int(ts_us) * 1000] = (labels.semantics, labels.mask_camera)
+    return out
+
+
 def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelConfig, opts: InferOptions,
-                  overwrite: bool = False) -> tuple[Path, int, dict[str, Any] | None]:
-    """Run GEM over ``bag``, write ``out_dir/<bag name>_gem``; returns (path, inferences, eval report dict)."""
+                  overwrite: bool = False, occ3d: Occ3DLocator | None = None) -> tuple[Path, int, dict[str, Any] | None]:
+    """Run GEM over ``bag``, write ``out_dir/<bag name>_gem``; returns (path, inferences, eval report dict).
+
+    ``occ3d``: score against this Occ3D folder's labels of the bag's scene instead of the bag's
+    ``/occ3d/ground_truth`` topic.
+    """
     from gem_core.evaluate import EvalReport
     from gem_core.splat import splat_sparse
 
@@ -336,6 +374,8 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
     count = 0
     with AnyReader([bag], default_typestore=bag_typestore()) as reader:
         ctx = read_context(reader)
+        if occ3d is not None:
+            ctx.gt = occ3d_ground_truth(occ3d, bag_scene_name(bag))
         cams = image_topics(reader)
         camera_index = {topic: CAMERA_CHANNELS.index(ch) for topic, ch in cams.items()}
         feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near)
@@ -418,6 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="image encoder dtype (default %(default)s: exact; 'auto' = bfloat16 on CPUs with AMX, "
                         "as the live node does)")
     p.add_argument("--max-inferences", type=int, default=0, help="stop after N forecasts (0 = all)")
+    p.add_argument("--occ3d-root", type=Path, help="score against this Occ3D-nuScenes folder's labels of the bag's "
+                   "scene (gts/, annotations.json) instead of the bag's /occ3d/ground_truth")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output bag")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -448,7 +490,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         model.encoder.set_inference_dtype(encoder_inference_dtype(args.encoder_precision, args.device))
         opts = InferOptions(tuple(args.horizons), args.min_probability, args.device, args.max_inferences,
                             not args.quiet)
-        path, count, report = run_inference(args.bag, args.out, model, cfg, opts, args.overwrite)
+        occ3d = Occ3DLocator(args.occ3d_root) if args.occ3d_root is not None else None
+        path, count, report = run_inference(args.bag, args.out, model, cfg, opts, args.overwrite, occ3d)
     except (BagInputError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"gem-bag-infer: error: {exc}", file=sys.stderr)
         return 1

@@ -17,7 +17,7 @@ import numpy as np
 from bags.ego_motion import EgoTrack, ego_track
 from bags.topics import CAMERA_CHANNELS, LIDAR_CHANNEL
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
-from gem_core.data.occ3d import label_path
+from gem_core.data.occ3d import Occ3DLocator
 
 
 @dataclass(frozen=True)
@@ -102,8 +102,11 @@ def _extrinsic(tables: NuScenesTables, channel: str, cs: dict[str, Any]) -> Extr
     return Extrinsic(channel, tuple(float(v) for v in t), tuple(float(v) for v in q), k)  # type: ignore[arg-type]
 
 
-def gather_scene(tables: NuScenesTables, scene_name: str) -> SceneStreams:
+def gather_scene(tables: NuScenesTables, scene_name: str, occ3d: Occ3DLocator | None = None) -> SceneStreams:
     """Collect and validate the streams of one scene.
+
+    ``occ3d`` says where the Occ3D labels are (None = inside the nuScenes root); a scene it holds must
+    have the labels of every keyframe.
 
     Raises:
         KeyError: no scene of that name.
@@ -151,17 +154,18 @@ def gather_scene(tables: NuScenesTables, scene_name: str) -> SceneStreams:
     except ValueError as exc:
         raise NuScenesFormatError(f"{_table(tables, 'ego_pose')}: ego poses of scene {scene_name}: {exc}") from exc
 
-    gts_dir = tables.root / "gts" / scene_name
+    occ3d = Occ3DLocator(tables.root) if occ3d is None else occ3d
+    has_gt = occ3d.has_scene(scene_name)
     keyframes = []
     for token in sample_tokens:
         sample = tables.get("sample", token)
         lidar_token = sample["data"].get(LIDAR_CHANNEL)
         stamp_us = int(tables.get("sample_data", lidar_token)["timestamp"]) if lidar_token else int(sample["timestamp"])
         labels = None
-        if gts_dir.is_dir():
-            labels = label_path(tables.root, scene_name, token)
+        if has_gt:
+            labels = occ3d.label_file(scene_name, token)
             if not labels.is_file():
-                raise NuScenesFormatError(f"Occ3D ground truth of scene {scene_name} ({gts_dir}) lacks keyframe "
+                raise NuScenesFormatError(f"Occ3D ground truth of scene {scene_name} ({occ3d.root}) lacks keyframe "
                                           f"{token}: {labels} does not exist")
         keyframes.append(Keyframe(token, stamp_us * 1000, labels))
     if not any(frames.get(c) for c in CAMERA_CHANNELS):

@@ -21,7 +21,7 @@ from gem_core.config import OCC3D_GRID, GridConfig
 from gem_core.data.images import ImageConfig, load_image
 from gem_core.data.index import KeyframeIndex
 from gem_core.data.nuscenes import CAMERA_CHANNELS, NuScenesTables
-from gem_core.data.occ3d import label_path, load_annotations, load_labels, resolve_gt_path
+from gem_core.data.occ3d import Occ3DLocator, load_labels
 from gem_core.data.sample import Sample
 from gem_core.data.splits import resolve_split
 
@@ -106,26 +106,17 @@ class OccDataset(Dataset):
                  config: DatasetConfig = DatasetConfig(), occ3d_root: str | Path | None = None) -> None:
         self.root = Path(root)
         self.occ3d_root = self.root if occ3d_root is None else Path(occ3d_root)
-        if occ3d_root is not None and not self.occ3d_root.is_dir():
-            raise FileNotFoundError(f"Occ3D root {self.occ3d_root} does not exist")
         self.config = config
         self.version = version
+        occ3d = Occ3DLocator(self.occ3d_root)
         tables = NuScenesTables(self.root, version, keyframes_only=True, annotations=config.load_boxes)
-        ann_path = self.occ3d_root / "annotations.json"
-        ann = load_annotations(ann_path) if ann_path.is_file() else None
         names = [s["name"] for s in tables.scenes]
         self.scene_names = resolve_split(self.occ3d_root, version, split, names, config.split_file,
-                                         annotation_splits=ann.splits if ann is not None else None)
-        gt_paths = ann.gt_paths if ann is not None else {}
-
-        def label_file(scene_name: str, token: str) -> Path:
-            given = gt_paths.get((scene_name, token))
-            return resolve_gt_path(self.occ3d_root, given) if given else label_path(self.occ3d_root, scene_name, token)
-
-        self.index = KeyframeIndex.build(tables, self.scene_names, config.cameras, label_file,
+                                         annotation_splits=occ3d.annotations.splits if occ3d.annotations else None)
+        self.index = KeyframeIndex.build(tables, self.scene_names, config.cameras, occ3d.label_file,
                                          load_lidar=config.load_lidar, load_boxes=config.load_boxes)
         self.table_dir = tables.table_dir
-        del tables, ann, gt_paths
+        del tables, occ3d
         # Items: the keyframe index f of "now" for every keyframe with its whole window inside its scene.
         h, k = config.num_history, config.num_future
         starts = self.index.scene_start

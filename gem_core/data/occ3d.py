@@ -136,10 +136,47 @@ class Occ3DAnnotations:
     Attributes:
         splits: {"train": [scene names], "val": [...]}.
         gt_paths: {(scene name, sample token): gt_path as written}; empty when the file has none.
+        timestamps: {(scene name, sample token): keyframe timestamp, µs} where the file gives one.
     """
 
     splits: dict[str, list[str]]
     gt_paths: dict[tuple[str, str], str]
+    timestamps: dict[tuple[str, str], int]
+
+    def scene_frames(self, scene: str) -> list[tuple[str, int]]:
+        """(token, timestamp µs) of a scene's frames that carry a timestamp, in time order."""
+        return sorted(((tok, ts) for (sc, tok), ts in self.timestamps.items() if sc == scene), key=lambda x: x[1])
+
+
+class Occ3DLocator:
+    """Where the label files of an Occ3D root are: ``gt_path`` of ``annotations.json`` when it names one,
+    else ``<root>/gts/<scene>/<token>/labels.npz``.
+
+    Args:
+        root: the Occ3D folder (``gts/``, ``annotations.json``); the nuScenes root when Occ3D lies inside it.
+
+    Raises:
+        FileNotFoundError: ``root`` does not exist.
+        Occ3DFormatError: a broken ``annotations.json``.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"Occ3D root {self.root} does not exist")
+        ann = self.root / "annotations.json"
+        self.annotations: Occ3DAnnotations | None = load_annotations(ann) if ann.is_file() else None
+
+    def label_file(self, scene_name: str, sample_token: str) -> Path:
+        """The labels.npz of one keyframe (not checked for existence)."""
+        given = self.annotations.gt_paths.get((scene_name, sample_token)) if self.annotations else None
+        return resolve_gt_path(self.root, given) if given else label_path(self.root, scene_name, sample_token)
+
+    def has_scene(self, scene_name: str) -> bool:
+        """Whether this root holds ground truth of the scene (annotations.json lists it, or gts/<scene>/ exists)."""
+        if self.annotations is not None and any(sc == scene_name for sc, _ in self.annotations.gt_paths):
+            return True
+        return (self.root / "gts" / scene_name).is_dir()
 
 
 def load_annotations(path: str | Path) -> Occ3DAnnotations:
@@ -156,6 +193,7 @@ def load_annotations(path: str | Path) -> Occ3DAnnotations:
         raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
     splits = _splits_of(ann, path)
     gt_paths: dict[tuple[str, str], str] = {}
+    timestamps: dict[tuple[str, str], int] = {}
     infos = ann.get("scene_infos", {}) if isinstance(ann, dict) else {}
     if not isinstance(infos, dict):
         raise Occ3DFormatError(f"Occ3D annotations {path}: 'scene_infos' must map scene names to frames")
@@ -165,7 +203,9 @@ def load_annotations(path: str | Path) -> Occ3DAnnotations:
         for token, frame in frames.items():
             if isinstance(frame, dict) and isinstance(frame.get("gt_path"), str):
                 gt_paths[(scene, token)] = frame["gt_path"]
-    return Occ3DAnnotations(splits, gt_paths)
+            if isinstance(frame, dict) and isinstance(frame.get("timestamp"), (int, float)):
+                timestamps[(scene, token)] = int(frame["timestamp"])
+    return Occ3DAnnotations(splits, gt_paths, timestamps)
 
 
 def voxel_centres(grid: GridConfig = OCC3D_GRID) -> np.ndarray:
@@ -208,5 +248,5 @@ def _splits_of(ann: object, path: Path) -> dict[str, list[str]]:
 __all__ = [
     "LABEL_KEYS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
     "voxel_centres", "empty_labels", "load_annotation_splits", "load_annotations", "Occ3DAnnotations",
-    "resolve_gt_path",
+    "resolve_gt_path", "Occ3DLocator",
 ]
