@@ -139,7 +139,9 @@ def _box_local(points: np.ndarray, box: KeyframeBox) -> np.ndarray:
 
 def points_in_box(points: np.ndarray, box: KeyframeBox) -> int:
     """How many world points [P, 3] lie inside the box."""
-    local = _box_local(points, box)
+    r = 0.5 * float(np.hypot(box.size[0], box.size[1]))
+    near = points[(np.abs(points[:, 0] - box.centre[0]) <= r) & (np.abs(points[:, 1] - box.centre[1]) <= r)]
+    local = _box_local(near, box)
     return int(np.all(np.abs(local) <= 0.5 * box.size, axis=1).sum())
 
 
