@@ -358,7 +358,8 @@ def occ3d_ground_truth(occ3d: Occ3DLocator, scene: str, grid: GridConfig = OCC3D
 
 
 def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelConfig, opts: InferOptions,
-                  overwrite: bool = False, occ3d: Occ3DLocator | None = None) -> tuple[Path, int, dict[str, Any] | None]:
+                  overwrite: bool = False, occ3d: Occ3DLocator | None = None
+                  ) -> tuple[Path, int, dict[str, Any] | None]:
     """Run GEM over ``bag``, write ``out_dir/<bag name>_gem``; returns (path, inferences, eval report dict).
 
     ``occ3d``: score against this Occ3D folder's labels of the bag's scene instead of the bag's

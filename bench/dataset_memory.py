@@ -103,7 +103,8 @@ def write_root(root: Path, scale: float) -> dict[str, int]:
     tables["map"].append({"token": _tok("map"), "log_tokens": [lg["token"] for lg in tables["log"]],
                           "category": "semantic_prior", "filename": "maps/none.png"})
     tables["category"] = [{"token": _tok("cat", i), "name": f"vehicle.car{i}", "description": "car"} for i in range(23)]
-    tables["attribute"] = [{"token": _tok("attr", i), "name": f"vehicle.moving{i}", "description": "m"} for i in range(8)]
+    tables["attribute"] = [{"token": _tok("attr", i), "name": f"vehicle.moving{i}", "description": "m"}
+                           for i in range(8)]
     tables["visibility"] = [{"token": str(i), "level": f"v{i}", "description": "v"} for i in range(1, 5)]
     infos: dict[str, dict] = {}
     ts = 1_532_402_927_647_951
@@ -114,7 +115,8 @@ def write_root(root: Path, scale: float) -> dict[str, int]:
             cs[ch] = _tok("cs", s, ch)
             tables["calibrated_sensor"].append({
                 "token": cs[ch], "sensor_token": _tok("sensor", ch), "translation": [1.7, 0.01, 1.5],
-                "rotation": _quat(0.1), "camera_intrinsic": [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]]
+                "rotation": _quat(0.1),
+                "camera_intrinsic": [[1266.4, 0.0, 816.3], [0.0, 1266.4, 491.5], [0.0, 0.0, 1.0]]
                 if ch.startswith("CAM") else []})
         samples = [_tok("sample", s, k) for k in range(per_scene)]
         scene_infos: dict[str, dict] = {}

@@ -27,7 +27,8 @@ The camera mask (``mask_camera`` of each future GT) is ON by default, as in the 
 (and OccWorld's forecasting evaluation); ``--no-camera-mask`` scores every voxel. Collision rates are
 the occupancy-based variant of :mod:`gem_core.metrics` (no GT boxes here): not directly comparable to
 box-based numbers in papers; in model mode the box-based rate (GT agent boxes from sample_annotation,
-OccWorld's denominator: all samples) is reported beside it. ``--json FILE`` (``-`` = stdout) writes the scores for machines.
+OccWorld's denominator: all samples) is reported beside it. ``--json FILE`` (``-`` = stdout) writes the
+scores for machines.
 """
 
 from __future__ import annotations

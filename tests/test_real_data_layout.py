@@ -21,7 +21,7 @@ CFG = DatasetConfig(image=ImageConfig((32, 64)), num_history=2, num_future=2, ca
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
     root = tmp_path_factory.mktemp("layout") / "synth"
-    generate_dataset(root, 2, seed=11, config=SynthConfig(duration=5.0, image_size=(32, 56), camera_hz=2.0,
+    generate_dataset(root, 1, seed=11, config=SynthConfig(duration=5.0, image_size=(32, 56), camera_hz=4.0,
                                                           lidar_azimuths=90), progress=False)
     return root
 
@@ -75,6 +75,14 @@ def test_cli_tools_take_occ3d_root(synth, tmp_path):
 
 
 def test_compact_index_holds_no_tables(synth):
+    from gem_core.data import NuScenesTables
+
+    full, keys = NuScenesTables(synth, DEFAULT_VERSION), NuScenesTables(synth, DEFAULT_VERSION, keyframes_only=True,
+                                                                        annotations=False)
+    assert len(keys.tables["sample_data"]) == sum(sd["is_key_frame"] for sd in full.tables["sample_data"])
+    assert len(keys.tables["sample_data"]) < len(full.tables["sample_data"])  # sweeps dropped while parsing
+    assert {p["token"] for p in keys.tables["ego_pose"]} == {sd["ego_pose_token"] for sd in keys.tables["sample_data"]}
+    assert "sample_annotation" not in keys.tables and "sample_annotation" in full.tables
     ds = OccDataset(synth, DEFAULT_VERSION, split="all", config=replace_cfg(load_boxes=True))
     assert not hasattr(ds, "tables")
     ix = ds.index
