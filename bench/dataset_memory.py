@@ -182,7 +182,7 @@ def write_root(root: Path, scale: float) -> dict[str, int]:
         ts += 30_000_000
     for key, records in tables.items():
         with open(root / VERSION / f"{key}.json", "w", encoding="utf-8") as f:
-            json.dump(records, f, indent=0)
+            json.dump(records, f)
     names = [s["name"] for s in tables["scene"]]
     with open(root / "annotations.json", "w", encoding="utf-8") as f:
         json.dump({"train_split": names, "val_split": [], "scene_infos": infos}, f)

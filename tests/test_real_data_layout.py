@@ -135,14 +135,16 @@ def torchvision_resnet18_state() -> OrderedDict:
     return state
 
 
-def test_backbone_weights_load_into_training(synth, tmp_path, capsys):
+def test_backbone_weights_and_occ3d_root_in_training(synth, tmp_path, capsys):
     from gem_core.checkpoint import load_checkpoint
     from gem_core.train import main
 
     state = torchvision_resnet18_state()
     weights = tmp_path / "resnet18-torchvision.pth"
     torch.save(state, weights)
-    common = ["--data", str(synth), "--version", DEFAULT_VERSION, "--split", "all", "--preset", "SMALL",
+    nus, occ = split_layout(synth, tmp_path / "layout")  # and gem-train reads Occ3D from its own folder
+    common = ["--data", str(nus), "--occ3d-root", str(occ), "--version", DEFAULT_VERSION, "--split", "all",
+              "--preset", "SMALL",
               "--num-gaussians", "256", "--num-cameras", "1", "--num-history", "2", "--image-size", "32", "64",
               "--grid-voxel", "1.6", "--max-steps", "1", "--lr", "0", "--samples", "1", "--no-progress",
               "--device", "cpu"]
