@@ -4,7 +4,11 @@ Layout: ``<root>/gts/<scene_name>/<sample_token>/labels.npz`` with keys ``semant
 ``mask_camera``, each uint8 [200, 200, 16] in axis order (x, y, z), in the ego frame at the keyframe's
 LIDAR_TOP timestamp. Voxel [i, j, k] has its centre at
 (x_min + (i + 0.5) v, y_min + (j + 0.5) v, z_min + (k + 0.5) v) (see ``GridConfig``).
-``<root>/annotations.json`` (Occ3D) holds ``train_split``, ``val_split`` and ``scene_infos``.
+``<root>/annotations.json`` (Occ3D) holds ``train_split``, ``val_split`` and ``scene_infos``
+(``scene_infos[scene][token]['gt_path']`` names each keyframe's label file, relative to the Occ3D root).
+
+Occ3D-nuScenes ships as its own folder (``gts/``, ``annotations.json``, ``imgs/``); the tools take it
+as ``--occ3d-root`` (default: the nuScenes root, for a copy with ``gts/`` inside it).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import numpy as np
 
 from gem_core.classes import FREE, NUM_CLASSES
 from gem_core.config import OCC3D_GRID, GridConfig
-from gem_core.data.paths import path_inside, safe_component
+from gem_core.data.paths import UnsafePathError, path_inside, safe_component
 
 LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
 
@@ -112,6 +116,108 @@ def save_labels(path: str | Path, labels: Occ3DLabels) -> None:
     os.replace(tmp, path)
 
 
+def resolve_gt_path(root: str | Path, gt_path: str) -> Path:
+    """The label file that an ``annotations.json`` ``gt_path`` names, under the Occ3D ``root``.
+
+    A relative path is taken from ``root`` (a leading ``./`` dropped); a path naming a folder gets
+    ``labels.npz`` appended; a path with a foreign prefix (``data/occ3d/gts/...``) that does not exist
+    under ``root`` is retried from its ``gts/`` part.
+    """
+    root = Path(root)
+    raw = Path(gt_path)
+    if raw.is_absolute():
+        raise UnsafePathError(f"Occ3D gt_path {gt_path!r} is absolute: it must name a file inside {root}")
+    path = path_inside(root, str(Path(*[p for p in raw.parts if p != "."])), what="Occ3D gt_path")
+    if path.suffix != ".npz":
+        path = path / "labels.npz"
+    if not path.is_file() and "gts" in path.parts:
+        parts = path.parts
+        tail = path_inside(root, str(Path(*parts[len(parts) - 1 - parts[::-1].index("gts"):])), what="Occ3D gt_path")
+        if tail.is_file():
+            return tail
+    return path
+
+
+@dataclass(frozen=True)
+class Occ3DAnnotations:
+    """What the project reads from an Occ3D ``annotations.json``.
+
+    Attributes:
+        splits: {"train": [scene names], "val": [...]}.
+        gt_paths: {(scene name, sample token): gt_path as written}; empty when the file has none.
+        timestamps: {(scene name, sample token): keyframe timestamp, µs} where the file gives one.
+    """
+
+    splits: dict[str, list[str]]
+    gt_paths: dict[tuple[str, str], str]
+    timestamps: dict[tuple[str, str], int]
+
+    def scene_frames(self, scene: str) -> list[tuple[str, int]]:
+        """(token, timestamp µs) of a scene's frames that carry a timestamp, in time order."""
+        return sorted(((tok, ts) for (sc, tok), ts in self.timestamps.items() if sc == scene), key=lambda x: x[1])
+
+
+class Occ3DLocator:
+    """Where the label files of an Occ3D root are: ``gt_path`` of ``annotations.json`` when it names one,
+    else ``<root>/gts/<scene>/<token>/labels.npz``.
+
+    Args:
+        root: the Occ3D folder (``gts/``, ``annotations.json``); the nuScenes root when Occ3D lies inside it.
+
+    Raises:
+        FileNotFoundError: ``root`` does not exist.
+        Occ3DFormatError: a broken ``annotations.json``.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"Occ3D root {self.root} does not exist")
+        ann = self.root / "annotations.json"
+        self.annotations: Occ3DAnnotations | None = load_annotations(ann) if ann.is_file() else None
+
+    def label_file(self, scene_name: str, sample_token: str) -> Path:
+        """The labels.npz of one keyframe (not checked for existence)."""
+        given = self.annotations.gt_paths.get((scene_name, sample_token)) if self.annotations else None
+        return resolve_gt_path(self.root, given) if given else label_path(self.root, scene_name, sample_token)
+
+    def has_scene(self, scene_name: str) -> bool:
+        """Whether this root holds ground truth of the scene (annotations.json lists it, or gts/<scene>/ exists)."""
+        if self.annotations is not None and any(sc == scene_name for sc, _ in self.annotations.gt_paths):
+            return True
+        return path_inside(self.root / "gts", safe_component(scene_name, "Occ3D scene name"),
+                           what="Occ3D scene folder").is_dir()
+
+
+def load_annotations(path: str | Path) -> Occ3DAnnotations:
+    """Read the splits and every frame's ``gt_path`` of an Occ3D ``annotations.json`` (parsed once).
+
+    Raises:
+        Occ3DFormatError: not JSON, splits missing, or ``scene_infos`` not a mapping of mappings.
+    """
+    path = Path(path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            ann = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
+    splits = _splits_of(ann, path)
+    gt_paths: dict[tuple[str, str], str] = {}
+    timestamps: dict[tuple[str, str], int] = {}
+    infos = ann.get("scene_infos", {}) if isinstance(ann, dict) else {}
+    if not isinstance(infos, dict):
+        raise Occ3DFormatError(f"Occ3D annotations {path}: 'scene_infos' must map scene names to frames")
+    for scene, frames in infos.items():
+        if not isinstance(frames, dict):
+            raise Occ3DFormatError(f"Occ3D annotations {path}: scene_infos[{scene!r}] must map tokens to frames")
+        for token, frame in frames.items():
+            if isinstance(frame, dict) and isinstance(frame.get("gt_path"), str):
+                gt_paths[(scene, token)] = frame["gt_path"]
+            if isinstance(frame, dict) and isinstance(frame.get("timestamp"), (int, float)):
+                timestamps[(scene, token)] = int(frame["timestamp"])
+    return Occ3DAnnotations(splits, gt_paths, timestamps)
+
+
 def voxel_centres(grid: GridConfig = OCC3D_GRID) -> np.ndarray:
     """[X, Y, Z, 3] float64 voxel-centre coordinates in the ego frame, metres."""
     axes = [lo + (np.arange(n) + 0.5) * grid.voxel_size
@@ -136,6 +242,10 @@ def load_annotation_splits(path: str | Path) -> dict[str, list[str]]:
             ann = json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
+    return _splits_of(ann, path)
+
+
+def _splits_of(ann: object, path: Path) -> dict[str, list[str]]:
     out = {}
     for split, key in (("train", "train_split"), ("val", "val_split")):
         names = ann.get(key) if isinstance(ann, dict) else None
@@ -147,5 +257,6 @@ def load_annotation_splits(path: str | Path) -> dict[str, list[str]]:
 
 __all__ = [
     "LABEL_KEYS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
-    "voxel_centres", "empty_labels", "load_annotation_splits",
+    "voxel_centres", "empty_labels", "load_annotation_splits", "load_annotations", "Occ3DAnnotations",
+    "resolve_gt_path", "Occ3DLocator",
 ]
