@@ -78,10 +78,10 @@ test-slow:
 
 # gem_node + gem-replay of the sample bag + the query service -> pictures and metrics in out/demo/ (~1 min).
 # To refresh the README's pictures after changing the shipped model:
-#   source ./env.sh && python -m gem_ros.demo --out out/demo --publish-images docs/images
+#   source ./env.sh && python -m gem_tools.demo --out out/demo --publish-images docs/images
 demo:
 	$(MAKE) --no-print-directory -j2 setup sample
-	source ./env.sh && python -m gem_ros.demo --out out/demo
+	source ./env.sh && python -m gem_tools.demo --out out/demo
 
 bench: setup
 	source ./env.sh && python bench/splat.py && python bench/model.py

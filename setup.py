@@ -9,7 +9,7 @@ PACKAGE = "gem_ros"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["gem_core", "gem_core.*", "gem_ros", "gem_ros.*", "bags", "bags.*"]),
+    packages=find_packages(include=["gem_core", "gem_core.*", "gem_ros", "gem_ros.*", "bags", "bags.*", "gem_tools", "gem_tools.*"]),
     package_data={"bags": ["sample/*.md"], "gem_ros": ["config/*.yaml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -2,7 +2,7 @@
 
 Reads the cameras (compressed or raw), camera_info, /tf_static and /odom of a converted bag and feeds the
 camera messages (header stamps) through the live node's input path (:class:`KeyframeFeed`: the node's
-:class:`gem_ros.sync.CameraSynchroniser` and :class:`gem_ros.sync.FrameHistory` with the node's default
+:class:`gem_core.ingest.sync.CameraSynchroniser` and :class:`gem_core.ingest.sync.FrameHistory` with the node's default
 parameters, keyframes every ``frame_dt``, a time jump back resets the history), so frames are grouped and
 history frames picked exactly as ``gem_node`` does. On every keyframe once the history is full it runs GEM
 and writes, stamped at the observation (the newest camera stamp of the frame), frame base_link:
@@ -49,9 +49,9 @@ from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
 from gem_core.data.occ3d import Occ3DLocator, load_labels
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
-from gem_ros.errors import InputRejected, RejectReason
-from gem_ros.odometry_gate import OdometryGate, OdometryLimits
-from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
+from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.odometry import OdometryGate, OdometryLimits
+from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
 GT_MATCH_NS = 100_000_000
@@ -121,7 +121,7 @@ def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tup
 
 def plausible_odometry(stamps: np.ndarray, poses: np.ndarray, limits: OdometryLimits = ODOM_LIMITS
                        ) -> tuple[np.ndarray, tuple[int, ...]]:
-    """Which odometry samples gem_node would use (:class:`gem_ros.odometry_gate.OdometryGate`, its defaults).
+    """Which odometry samples gem_node would use (:class:`gem_core.ingest.odometry.OdometryGate`, its defaults).
 
     Args:
         stamps: [P] int64 ns, sorted; poses: [P, 4, 4] base_link -> odom.

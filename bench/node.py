@@ -34,7 +34,7 @@ from gem_msgs.srv import QueryOccupancy
 from sensor_msgs.msg import PointCloud2
 
 from gem_core.machine import machine_info
-from gem_ros.harness import GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
+from gem_tools.harness import GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
 
 NS = 1_000_000_000
 

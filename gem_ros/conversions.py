@@ -6,7 +6,7 @@ label uint8, probability float32), nav_msgs/Path, gem_msgs/GaussianWorld, visual
 
 Quaternions are (x, y, z, w) in messages and (w, x, y, z) inside gem_core; the conversion happens here.
 Bad input raises :class:`InputRejected` carrying a :class:`RejectReason`, which the node counts (both are
-defined ROS-free in :mod:`gem_ros.errors` and re-exported here).
+defined ROS-free in :mod:`gem_core.ingest.errors` and re-exported here).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from gem_core.classes import CLASS_COLORS, CLASS_NAMES, FREE
 from gem_core.data.images import ImageConfig, ResizeCrop, resize_crop_for
 from gem_core.gaussians import GaussianWorld
-from gem_ros.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_ros.errors
+from gem_core.ingest.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_core.ingest.errors
 
 # --- time ------------------------------------------------------------------------------------------
 

@@ -1,7 +1,7 @@
 """``gem_node``: six cameras + odometry in; future occupancy, the planned path and a query service out.
 
-Data path: camera messages -> :class:`~gem_ros.sync.CameraSynchroniser` (6-camera frame) + nearest
-odometry pose -> :class:`~gem_ros.sync.FrameHistory` (2 s) -> on each keyframe (or at a fixed rate) a
+Data path: camera messages -> :class:`~gem_core.ingest.sync.CameraSynchroniser` (6-camera frame) + nearest
+odometry pose -> :class:`~gem_core.ingest.sync.FrameHistory` (2 s) -> on each keyframe (or at a fixed rate) a
 compute thread runs :class:`ForecastRunner` (decode + encode only the frames not yet cached, then GEM's
 forward) -> the Gaussian world is kept -> per horizon ``slice_at`` + ``splat_sparse`` -> PointCloud2;
 plan -> Path; world -> gem_msgs/GaussianWorld + MarkerArray. ``~/query_occupancy`` slices the kept world
@@ -50,10 +50,10 @@ from gem_core.heads import plan_pose_at
 from gem_core.splat import splat_sparse
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
-from gem_ros.odometry_gate import OdometryGate, OdometryLimits
+from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix,
                             is_shipped_config, model_config, output_grid)
-from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
+from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
 

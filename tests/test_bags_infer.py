@@ -1,4 +1,4 @@
-"""gem-bag-infer over a converted fixture bag, and its input path: the live node's gem_ros.sync
+"""gem-bag-infer over a converted fixture bag, and its input path: the live node's gem_core.ingest.sync
 synchroniser and history (ROS-free), fed as gem_node feeds them (bags.infer.KeyframeFeed)."""
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from bags.infer import main as infer_main
 from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, occupancy_topic
 from bags.typestore import bag_typestore
 from gem_core.config import SMALL
-from gem_ros.errors import InputRejected, RejectReason
-from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
+from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
 MS = 1_000_000
@@ -123,7 +123,7 @@ def test_feed_defaults_are_the_nodes() -> None:
 
 def test_bag_infer_needs_no_rclpy() -> None:
     code = ("import sys; sys.modules['rclpy'] = None; sys.modules['sensor_msgs'] = None; "
-            "import bags.infer, gem_ros.sync")
+            "import bags.infer, gem_core.ingest.sync")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
 
 

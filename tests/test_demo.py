@@ -12,7 +12,7 @@ import pytest
 
 from gem_core.classes import CLASS_COLORS, CLASS_INDEX, FREE
 from gem_core.config import GridConfig
-from gem_ros import demo
+from gem_tools import demo
 from gem_ros.params import PARAMETERS, resolve_checkpoint, validate
 
 GRID = GridConfig(x_range=(-8.0, 8.0), y_range=(-8.0, 8.0), z_range=(-1.0, 0.6), voxel_size=0.4)  # 40 x 40 x 4

@@ -17,7 +17,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from bags.replay import message_class
 from bags.typestore import is_known_msgtype
-from gem_ros.harness import REPO, private_domain_id, ros_env
+from gem_tools.harness import REPO, private_domain_id, ros_env
 
 SAMPLE = REPO / "bags" / "sample" / "synth_sample"
 ZEN = "Beautiful is better than ugly"

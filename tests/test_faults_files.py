@@ -34,7 +34,7 @@ from gem_core.data.occ3d import label_path
 from gem_core.data.paths import UnsafePathError, path_inside
 from gem_core.evaluate import main as eval_main
 from gem_core.train import main as train_main
-from gem_ros.harness import REPO, private_domain_id, ros_env
+from gem_tools.harness import REPO, private_domain_id, ros_env
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
 SHIPPED = REPO / "models" / "gem_small_synth.pt"

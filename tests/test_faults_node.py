@@ -23,10 +23,10 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image
 
 from gem_ros.conversions import ns_to_stamp, stamp_to_ns
-from gem_ros.harness import (REPO, TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
+from gem_tools.harness import (REPO, TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id, ros_env)
 from gem_ros.params import CAMERA_CHANNELS, PARAMETERS, ParameterError, validate
-from gem_ros.sync import CameraSynchroniser
+from gem_core.ingest.sync import CameraSynchroniser
 
 NS = 1_000_000_000
 HALF = NS // 2

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from nav_msgs.msg import Path
 
-from gem_ros.errors import InputRejected, RejectReason
-from gem_ros.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
-from gem_ros.odometry_gate import OdometryGate, OdometryLimits
+from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
+from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 
 NS = 1_000_000_000
 HALF = NS // 2

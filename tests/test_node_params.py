@@ -15,7 +15,7 @@ import yaml
 from gem_core.checkpoint import save_checkpoint
 from gem_core.config import SMALL
 from gem_core.model import GEM
-from gem_ros.harness import REPO, private_domain_id, ros_env
+from gem_tools.harness import REPO, private_domain_id, ros_env
 from gem_ros.params import PARAMETERS, ParameterError, model_config, validate
 
 

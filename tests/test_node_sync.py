@@ -1,4 +1,4 @@
-"""gem_ros.sync (synchroniser, pose buffer, history selection) and gem_ros.conversions, without a ROS graph."""
+"""gem_core.ingest.sync (synchroniser, pose buffer, history selection) and gem_ros.conversions, without a ROS graph."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from std_msgs.msg import Header
 from gem_core.data.images import ImageConfig
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
-from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
+from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 
 def test_synchroniser_forms_frames_within_tolerance_and_counts_leftovers():

@@ -17,7 +17,7 @@ import pytest
 from nav_msgs.msg import Path
 
 from gem_core.backbone import encoder_inference_dtype
-from gem_ros.harness import (TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
+from gem_tools.harness import (TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id)
 from gem_ros.params import CAMERA_CHANNELS
 

@@ -16,7 +16,7 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from gem_ros.conversions import ns_to_stamp, read_occupancy_cloud, stamp_to_ns
-from gem_ros.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
+from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
 
 HORIZON_TOPICS = [f"/gem_node/occupancy/t{ms:04d}ms" for ms in (500, 1000, 1500, 2000, 2500, 3000)]
 NS = 1_000_000_000

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from gem_msgs.srv import QueryOccupancy
 
-from gem_ros.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, private_domain_id
+from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, private_domain_id
 
 
 def test_service_answers_no_world_yet_before_any_input():

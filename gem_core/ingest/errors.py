@@ -1,6 +1,6 @@
 """Why an input was not used: :class:`RejectReason` and :class:`InputRejected`.
 
-Plain Python (no ROS imports), so the synchroniser (:mod:`gem_ros.sync`) and the offline bag tool
+Plain Python (no ROS imports), so the synchroniser (:mod:`gem_core.ingest.sync`) and the offline bag tool
 (``bags/infer.py``) can use them without a ROS installation. :mod:`gem_ros.conversions` re-exports both.
 """
 

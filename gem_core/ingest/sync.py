@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from gem_ros.errors import InputRejected, RejectReason
+from gem_core.ingest.errors import InputRejected, RejectReason
 
 NS = 1_000_000_000
 

@@ -14,7 +14,7 @@ pose with the last accepted one:
   returns True and the node resets its history, so that no forecast mixes poses from both sides of the
   jump; the pose then becomes the new reference.
 
-Plain Python / numpy on integer-nanosecond stamps, no ROS calls (like :mod:`gem_ros.sync`).
+Plain Python / numpy on integer-nanosecond stamps, no ROS calls (like :mod:`gem_core.ingest.sync`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gem_ros.errors import InputRejected, RejectReason
+from gem_core.ingest.errors import InputRejected, RejectReason
 
 NS = 1_000_000_000
 MIN_DT_S = 0.1

@@ -1,6 +1,6 @@
 """``make demo``: GEM forecasting a scene end to end, on this machine, with no nuScenes, GPU or download.
 
-    python -m gem_ros.demo --out out/demo [--checkpoint PATH] [--bag PATH] [--publish-images docs/images]
+    python -m gem_tools.demo --out out/demo [--checkpoint PATH] [--bag PATH] [--publish-images docs/images]
 
 Steps (every ROS piece is a real process on a private, localhost-only graph):
 
@@ -656,7 +656,7 @@ def bag_info(bag: Path) -> tuple[int, float]:
 
 def run(args: argparse.Namespace) -> dict:
     """The whole demo; returns metrics.json's content. Raises DemoError."""
-    from gem_ros.harness import private_domain_id, ros_env
+    from gem_tools.harness import private_domain_id, ros_env
     from gem_ros.params import shipped_checkpoint
 
     started = time.monotonic()
@@ -820,7 +820,7 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m gem_ros.demo", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m gem_tools.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, required=True, help="output folder (pictures, summary.md, metrics.json)")
     p.add_argument("--checkpoint", type=Path, help="GEM checkpoint (default: the shipped models/gem_small_synth.pt)")
     p.add_argument("--bag", type=Path, default=DEFAULT_BAG, help="bag to replay (default: the sample bag)")
