@@ -124,7 +124,11 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, cl
         return probs.sum() * 0.0
     c = flat_p.shape[1]
     fg = torch.nn.functional.one_hot(flat_l, c).to(flat_p.dtype)  # [P, C]
-    errors = (fg - flat_p).abs()                                  # [P, C]
+    if classes == "present":
+        # Only the present classes enter the mean: sort just their columns (the sort is most of the cost).
+        present_cols = torch.bincount(flat_l, minlength=c) > 0
+        fg, flat_p = fg[:, present_cols], flat_p[:, present_cols]
+    errors = (fg - flat_p).abs()                                  # [P, C']
     errors_sorted, perm = torch.sort(errors, dim=0, descending=True, stable=True)
     fg_sorted = fg.gather(0, perm)                                # [P, C]
     gts = fg_sorted.sum(0, keepdim=True)                          # [1, C]
@@ -132,10 +136,7 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, cl
     union = gts + (1.0 - fg_sorted).cumsum(0)
     jaccard = 1.0 - intersection / union                          # [P, C]; union >= 1 everywhere
     grad = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]], dim=0)
-    per_class = (errors_sorted * grad).sum(0)                     # [C]
-    if classes == "present":
-        present = gts[0] > 0
-        return per_class[present].mean()
+    per_class = (errors_sorted * grad).sum(0)                     # [C'] (present classes, or all C)
     return per_class.mean()
 
 
