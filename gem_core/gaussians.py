@@ -17,6 +17,7 @@ pair of unit quaternions (left and right isoclinic rotations) and is sliced by t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -245,19 +246,35 @@ class GaussianWorld(_TensorValue):
         rs = r * self.scales[..., None, :]
         return rs @ rs.transpose(-1, -2)
 
-    def slice_at(self, t: float | Tensor) -> SlicedGaussians:
-        """The 3D Gaussians at query time(s) t.
+    def slice_at(self, t: float | Tensor, frame_time: float | None = None) -> SlicedGaussians:
+        """The 3D Gaussians at query time(s) t, expressed in the ego frame at t or at a fixed ``frame_time``.
 
         Args:
             t: seconds; a float (same for the batch), [B] (one time per sample) or [B, T].
+            frame_time: None (default): positions in the ego frame *at each query time t* (as Occ3D labels of
+                that future keyframe are, what training and scoring use). A float f (seconds, e.g. 0.0 = the
+                observation): positions in the ego frame at time f for every t. Only the ego-induced part
+                of the velocity moves the world between ego frames, so the primitive at time t sits at
+                μ_s + v (f − μ_t) + α v_dyn (t − f) in the ego frame at f: with f = 0 the static world stays
+                put and only dynamic motion remains (the frame ROS outputs stamped at the observation use).
+                First order in the ego motion, like v_ego itself: the covariance is not rotated.
 
         Returns:
-            SlicedGaussians with means μ_s + v (t − μ_t) [B, T, Q, 3], covariance Σ_{s|t} [B, Q, 3, 3] and
-            effective opacity o·exp(−(t − μ_t)² / (2 σ_t²)) [B, T, Q].
+            SlicedGaussians with means μ_s + v (t − μ_t) [B, T, Q, 3] (or the ``frame_time`` form above),
+            covariance Σ_{s|t} [B, Q, 3, 3] and effective opacity o·exp(−(t − μ_t)² / (2 σ_t²)) [B, T, Q].
         """
         times = _times_tensor(t, self.batch_size, self.means)
         dt = times[:, :, None] - self.t_anchor[:, None, :]                      # [B, T, Q] s
-        means = self.means[:, None] + self.velocity[:, None] * dt[..., None]    # [B, T, Q, 3]
+        if frame_time is None:
+            means = self.means[:, None] + self.velocity[:, None] * dt[..., None]    # [B, T, Q, 3], ego at t
+        else:
+            f = float(frame_time)
+            if not math.isfinite(f):
+                raise ValueError(f"frame_time must be finite (seconds) or None, got {frame_time}")
+            to_frame = f - self.t_anchor[:, None, :]                                 # [B, 1, Q] s, μ_t -> f
+            after = (times - f)[:, :, None, None]                                    # [B, T, 1, 1] s, f -> t
+            dyn = (self.alpha[..., None] * self.vel_dyn)[:, None]                    # [B, 1, Q, 3] m/s
+            means = self.means[:, None] + self.velocity[:, None] * to_frame[..., None] + dyn * after
         weight = torch.exp(-0.5 * (dt / self.sigma_t[:, None]) ** 2)             # w(t), [B, T, Q]
         return SlicedGaussians(means=means, covariances=self.covariance, opacity=self.opacity[:, None] * weight,
                                class_probs=self.class_probs, times=times)
@@ -406,8 +423,16 @@ class FullGaussianWorld(_TensorValue):
         rs = rotation_4d(self.q_left, self.q_right) * self.scales[..., None, :]
         return rs @ rs.transpose(-1, -2)
 
-    def slice_at(self, t: float | Tensor) -> SlicedGaussians:
-        """The 3D Gaussians at query time(s) t by conditioning Σ4 on t (same interface as GaussianWorld)."""
+    def slice_at(self, t: float | Tensor, frame_time: float | None = None) -> SlicedGaussians:
+        """The 3D Gaussians at query time(s) t by conditioning Σ4 on t (same interface as GaussianWorld).
+
+        Raises:
+            ValueError: ``frame_time`` given: a full 4D Gaussian has one velocity, with no ego-induced part to
+                take out, so it can only be sliced in the ego frame at t.
+        """
+        if frame_time is not None:
+            raise ValueError("FullGaussianWorld.slice_at: frame_time needs the decoupled velocity (vel_ego + α "
+                             "vel_dyn) of GaussianWorld; a full 4D Gaussian is sliced in the ego frame at t only")
         times = _times_tensor(t, self.batch_size, self.means)
         means, cov, weight = condition_on_time(self.means, self.covariance, times)
         return SlicedGaussians(means=means, covariances=cov, opacity=self.opacity[:, None] * weight,

@@ -177,3 +177,40 @@ def test_save_load_roundtrip_and_detach(tmp_path):
     assert w.to("cpu", dtype=F64).means.dtype == F64
     with pytest.raises(ValueError, match="GaussianWorld"):
         FullGaussianWorld.load(path)
+
+
+def one_primitive(mu_s, mu_t, vel_ego, vel_dyn, alpha) -> GaussianWorld:
+    t = lambda v: torch.tensor(v, dtype=F64)  # noqa: E731
+    return GaussianWorld(means=t(mu_s)[None, None], t_anchor=t(mu_t)[None], vel_ego=t(vel_ego)[None, None],
+                         vel_dyn=t(vel_dyn)[None, None], alpha=t(alpha)[None], scales=t([1.0, 1.0, 1.0])[None, None],
+                         quats=t([1.0, 0, 0, 0])[None, None], sigma_t=t([1.0])[None], opacity=t([0.5])[None],
+                         logits=torch.zeros(1, 1, 18, dtype=F64))
+
+
+def test_slice_in_observation_frame_hand_computed():
+    # A parked box 10 m ahead, anchored at μ_t = 1 s, while the ego drives at 5 m/s (v_ego = -5 x̂): at μ_t it
+    # is at x = 5 in the ego frame of that time, so at the observation (t = 0) it was at x = 10, and there
+    # it stays in the observation frame at every t; in the ego frame at t = 3 s it is at x = -5.
+    parked = one_primitive([5.0, 2.0, 0.5], [1.0], [-5.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0])
+    at_obs = parked.slice_at(torch.tensor([[0.0, 1.0, 3.0]], dtype=F64), frame_time=0.0)
+    assert_close(at_obs.means[0, :, 0], torch.tensor([[10.0, 2.0, 0.5]] * 3, dtype=F64))
+    assert_close(parked.slice_at(3.0).means[0, 0, 0], torch.tensor([-5.0, 2.0, 0.5], dtype=F64))
+    # A car: μ_s = (4, 0, 0) at μ_t = 0.5 s, vel_ego = (-5, 0, 0), vel_dyn = (8, 1, 0), α = 0.75 -> its own motion
+    # α v_dyn = (6, 0.75, 0). In the observation frame at t: μ_s + v (0 - μ_t) + α v_dyn t with v = (1, 0.75, 0):
+    # t = 0: (3.5, -0.375, 0); t = 2: (15.5, 1.125, 0). In the ego frame at t = 2: μ_s + v·1.5 = (5.5, 1.125, 0).
+    car = one_primitive([4.0, 0.0, 0.0], [0.5], [-5.0, 0.0, 0.0], [8.0, 1.0, 0.0], [0.75])
+    obs = car.slice_at(torch.tensor([[0.0, 2.0]], dtype=F64), frame_time=0.0).means[0, :, 0]
+    assert_close(obs, torch.tensor([[3.5, -0.375, 0.0], [15.5, 1.125, 0.0]], dtype=F64))
+    assert_close(car.slice_at(2.0).means[0, 0, 0], torch.tensor([5.5, 1.125, 0.0], dtype=F64))
+    # frame_time = t is the default form; opacity and covariance do not depend on the frame
+    w = make_world()
+    times = torch.tensor([[0.0, 1.0, 3.0], [0.5, 0.5, 2.0]], dtype=F64)
+    same = w.slice_at(1.0, frame_time=1.0)
+    assert_close(same.means, w.slice_at(1.0).means)
+    a, b = w.slice_at(times, frame_time=0.0), w.slice_at(times)
+    assert_close(a.opacity, b.opacity)
+    assert_close(a.covariances, b.covariances)
+    # the difference between the two frames is the ego-induced displacement over t (the static world's motion)
+    assert_close(b.means - a.means, w.vel_ego[:, None] * times[..., None, None])
+    with pytest.raises(ValueError, match="frame_time must be finite"):
+        w.slice_at(1.0, frame_time=float("nan"))
