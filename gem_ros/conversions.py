@@ -301,7 +301,12 @@ def gaussian_world_msg(header: Header, world: GaussianWorld, horizon: float):  #
 def gaussian_markers(header: Header, world: GaussianWorld, max_markers: int, min_speed: float = 0.1) -> MarkerArray:
     """Ellipsoids (SPHERE markers, diameter 2 σ per axis, rotated by the Gaussian) of the top-``max_markers``
     Gaussians by opacity, coloured by their most likely non-free class (alpha = opacity), plus an ARROW for
-    each whose velocity exceeds ``min_speed`` m/s (tip = position one second later). A DELETEALL comes first.
+    each whose own motion α·v_dyn exceeds ``min_speed`` m/s (tip = position one second later). A DELETEALL
+    comes first.
+
+    Positions are where each Gaussian is at the observation (t = 0, ``slice_at(0.0)``), in the ego frame at
+    the observation, which is what ``header`` (base_frame, observation stamp) says; the arrows leave out the
+    ego-induced velocity, which only moves the static world in later ego frames.
     """
     out = MarkerArray()
     out.markers.append(Marker(header=header, ns="gem_gaussians", action=Marker.DELETEALL))
@@ -314,10 +319,10 @@ def gaussian_markers(header: Header, world: GaussianWorld, max_markers: int, min
     probs = w.class_probs[0][idx]
     probs[:, FREE] = -1.0
     labels = probs.argmax(-1).tolist()
-    means = w.means[0][idx].tolist()
+    means = w.slice_at(0.0).means[0, 0][idx].tolist()                       # at t = 0, ego frame at t = 0
     scales = w.scales[0][idx].tolist()
     quats = w.quats[0][idx].tolist()  # w, x, y, z
-    vel = w.velocity[0][idx].tolist()
+    vel = (w.alpha[0, :, None] * w.vel_dyn[0])[idx].tolist()                # own motion, m/s
     ops = opacity[idx].tolist()
     for n, (label, mu, s, q, v, o) in enumerate(zip(labels, means, scales, quats, vel, ops)):
         r, g, b = CLASS_COLORS[label]

@@ -33,6 +33,7 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -50,8 +51,8 @@ from gem_core.heads import plan_pose_at
 from gem_core.splat import splat_sparse
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
-from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix,
-                            is_shipped_config, model_config, output_grid)
+from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
+                            horizon_topic_suffix, is_shipped_config, model_config, output_grid)
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
@@ -88,12 +89,27 @@ class Forecast:
         waypoints: [1, K, 2] planned positions, metres, waypoint k at (k + 1) * frame_dt.
         observation_ns: stamp of the newest frame it was inferred from (t = 0), ns.
         horizon: s, the largest valid query time.
+        observation_pose: [4, 4] float64 base -> odom pose at the observation (from odometry), or None.
     """
 
     world: GaussianWorld
     waypoints: torch.Tensor
     observation_ns: int
     horizon: float
+    observation_pose: np.ndarray | None = None
+
+
+def _transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points [P, 3] m moved by a [4, 4] rigid transform -> [P, 3] float32."""
+    pts = np.asarray(points, dtype=np.float64)
+    return (pts @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
+
+
+def _planar_transform(pose: tuple[float, float, float]) -> np.ndarray:
+    """[4, 4] transform of a planar pose (x, y, yaw): points in that pose's frame -> the reference frame."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
 class ForecastRunner:
@@ -221,24 +237,42 @@ class ForecastRunner:
             out = self.model(inp, features=features)
             world, waypoints = out.world, out.waypoints
         return Forecast(world=world, waypoints=waypoints, observation_ns=now.stamp_ns,
-                        horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt))
+                        horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt),
+                        observation_pose=np.asarray(now.pose, dtype=np.float64))
 
     @torch.inference_mode()
     def occupancy(self, forecast: Forecast, times_s: list[float], min_probability: float,
-                  classes: list[int] | None = None, min_alpha: float = 0.0
+                  classes: list[int] | None = None, min_alpha: float = 0.0, in_odom: bool = False
                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Occupied voxels at each query time: per time (centres [P, 3] m, labels [P], probability [P]).
 
+        The centres are in the ego frame *at the observation* (t = 0; base_frame at the forecast's stamp), or
+        with ``in_odom`` in the odom frame (through the odometry pose at the observation): the frame and stamp
+        the published header names, for every t. With decoupled velocities the world is sliced there directly
+        (``GaussianWorld.slice_at(t, frame_time=0.0)``: the grid box stays around the observed ego); a model
+        with one unified velocity (or full 4D covariances) cannot tell its static world from the ego's motion,
+        so its ego-frame-at-t voxels are moved by the planned ego pose at t instead.
+
         min_alpha: gem_core.splat.splat_sparse's approximation (0 = exact).
         """
-        sliced = forecast.world.slice_at(torch.tensor([times_s], dtype=torch.float32, device=self.device))
+        times = torch.tensor([times_s], dtype=torch.float32, device=self.device)
+        direct = isinstance(forecast.world, GaussianWorld) and self.cfg.velocity_mode == "decoupled"
+        sliced = forecast.world.slice_at(times, frame_time=0.0) if direct else forecast.world.slice_at(times)
         occ = splat_sparse(sliced, self.grid, min_probability=min_probability, classes=classes,
                            backend=self.splat_backend, min_alpha=min_alpha)
         t_index = occ.indices[:, 1].cpu().numpy()
         centres, labels, prob = occ.centres.cpu().numpy(), occ.labels.cpu().numpy(), occ.probability.cpu().numpy()
         # The voxels come ordered by time index: cut them into per-time views, no masks over all of them.
         bounds = np.searchsorted(t_index, np.arange(len(times_s) + 1))
-        return [(centres[a:b], labels[a:b], prob[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+        out = [(centres[a:b], labels[a:b], prob[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+        if not direct:
+            out = [(_transform_points(_planar_transform(self.plan_pose(forecast, t)), c), lab, p)
+                   for t, (c, lab, p) in zip(times_s, out)]
+        if in_odom:
+            if forecast.observation_pose is None:
+                raise ValueError("output in the odom frame needs the odometry pose of the observation")
+            out = [(_transform_points(forecast.observation_pose, c), lab, p) for c, lab, p in out]
+        return out
 
     @torch.inference_mode()
     def plan_pose(self, forecast: Forecast, t: float) -> tuple[float, float, float]:
@@ -336,6 +370,8 @@ class GemNode(Node):
             if self.p.publish_gaussians else None
         self.marker_pub = self.create_publisher(MarkerArray, "~/gaussian_markers", out_qos) \
             if self.p.publish_markers else None
+        self._marker_qos = out_qos
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(QueryOccupancy, "~/query_occupancy", self._on_query, callback_group=services)
         self.create_timer(self.p.diagnostics_period, self._publish_diagnostics, callback_group=timers)
@@ -346,6 +382,19 @@ class GemNode(Node):
                  f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}, "
                  f"{self.runner.runtime}), "
                  f"trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
+
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        """``ros2 param set`` on a run-time parameter (gem_ros.params.RUNTIME_PARAMETERS): validated as at
+        start-up, then used from the next inference or query; read-only ones are refused by rclpy itself."""
+        try:
+            new = apply_runtime_changes(self.p, {p.name: p.value for p in params})
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if new.publish_markers and self.marker_pub is None:
+            self.marker_pub = self.create_publisher(MarkerArray, "~/gaussian_markers", self._marker_qos)
+        self.p = new
+        self.get_logger().info("parameters changed: " + ", ".join(f"{p.name}={p.value!r}" for p in params))
+        return SetParametersResult(successful=True)
 
     # --- bookkeeping ---------------------------------------------------------------------------------
     def _reject(self, exc: InputRejected, camera: int | None = None) -> None:
@@ -619,17 +668,19 @@ class GemNode(Node):
         with self.lock:
             self.forecast = forecast
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
+        cloud_header = Header(frame_id=self.p.output_frame, stamp=header.stamp)
+        in_odom = self.p.output_frame != self.p.base_frame
         wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
         stages["splat"] = stages["publish"] = 0.0
         for h, pub in wanted:  # each cloud goes out as soon as it is ready
             self._run_jobs()
             t0 = time.monotonic()
             (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability,
-                                                                     min_alpha=self.p.splat_min_alpha)
+                                                             min_alpha=self.p.splat_min_alpha, in_odom=in_odom)
             t1 = time.monotonic()
             # Published here, not handed to another thread: the splat keeps both cores busy, so a second thread
             # only slows it (measured: splat +12 %, publish 2x, end to end no better).
-            pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
+            pub.publish(conv.occupancy_cloud(cloud_header, centres, labels, prob))
             stages["splat"] += t1 - t0
             stages["publish"] += time.monotonic() - t1
         latency = time.monotonic() - ready_wall
@@ -640,7 +691,7 @@ class GemNode(Node):
         if self.world_pub is not None and self._wanted(self.world_pub):
             self.world_pub.publish(conv.gaussian_world_msg(header, forecast.world, forecast.horizon))
             outputs.append("gaussians")
-        if self.marker_pub is not None and self._wanted(self.marker_pub):
+        if self.p.publish_markers and self.marker_pub is not None and self._wanted(self.marker_pub):
             self.marker_pub.publish(conv.gaussian_markers(header, forecast.world, self.p.max_markers))
             outputs.append("gaussian_markers")
         every = self.p.memory_trim_every
@@ -686,8 +737,10 @@ class GemNode(Node):
         if not 0.0 < min_p <= 1.0:
             response.message = f"min_probability {min_p} must be in (0, 1]"
             return response
-        runner, min_alpha = self.runner, self.p.splat_min_alpha
-        job = self._submit(lambda: (runner.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha)[0],
+        runner, min_alpha, frame = self.runner, self.p.splat_min_alpha, self.p.output_frame
+        in_odom = frame != self.p.base_frame
+        job = self._submit(lambda: (runner.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha,
+                                                     in_odom=in_odom)[0],
                                     runner.plan_pose(forecast, t)))
         try:
             (centres, labels, prob), pose = job.result(timeout=self.p.query_timeout)
@@ -699,7 +752,7 @@ class GemNode(Node):
             response.message = f"query failed: {type(exc).__name__}: {exc}"
             return response
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
-        response.occupancy = conv.occupancy_cloud(header, centres, labels, prob)
+        response.occupancy = conv.occupancy_cloud(Header(frame_id=frame, stamp=header.stamp), centres, labels, prob)
         response.planned_pose = conv.pose_stamped(header, *pose)
         response.observation_stamp = header.stamp
         response.stamp = conv.ns_to_stamp(forecast.observation_ns + int(round(t * NS)))

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -106,7 +106,13 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "keyframe_rate": (2.0, "Hz of keyframes on the camera stamps (the model's history spacing is 1 / frame_dt)."),
     "inference_rate": (2.0, "Hz of the wall-clock timer when inference_trigger is 'fixed_rate'."),
     "base_frame": ("base_link", "Ego frame id: output clouds, plan and markers are in it."),
-    "odom_frame": ("odom", "Frame id of the odometry pose (informational)."),
+    "odom_frame": ("odom", "Frame id of the odometry pose (the frame output_frame may select)."),
+    "output_frame": ("base_link", "Frame of the occupancy clouds and the query service's cloud, always at the "
+                                  "observation stamp their header carries: base_frame (default: the ego frame "
+                                  "at the observation, the frame the plan is in; static voxels stay put over "
+                                  "the horizon, only moving objects move) or odom_frame (the same points "
+                                  "moved by the odometry pose at the observation). Either way TF draws every "
+                                  "horizon where it belongs."),
     "sync_tolerance": (0.05, "s: the 6 camera stamps of a synchronised frame span at most this."),
     "history_length": (2.0, "s of history kept (frames older than newest - history_length are dropped); must "
                             "cover the model's (num_history - 1) * frame_dt."),
@@ -131,6 +137,21 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                                  "(e.g. a bag loop): the history is reset."),
     "diagnostics_period": (1.0, "s between /diagnostics messages."),
 }
+
+
+RUNTIME_PARAMETERS: dict[str, tuple[float, float] | None] = {
+    "min_probability": (0.0, 1.0),
+    "splat_min_alpha": (0.0, 0.5),
+    "max_markers": (0, 100_000),
+    "publish_markers": None,
+    "lazy_publishing": None,
+    "output_frame": None,
+}
+"""Parameters that ``ros2 param set`` may change while the node runs (name -> descriptor range or None); they
+take effect from the next inference or query. Every other parameter is read-only: it shapes the model, the
+subscriptions or the threads built at start-up (restart the node to change it)."""
+
+READ_ONLY_REASON = "read-only: fixed at start-up (model, topics, threads); restart gem_node to change it"
 
 
 @dataclass(frozen=True)
@@ -162,6 +183,7 @@ class NodeParams:
     inference_rate: float
     base_frame: str
     odom_frame: str
+    output_frame: str
     sync_tolerance: float
     history_length: float
     history_tolerance: float
@@ -205,13 +227,43 @@ def declare_node_params(node: Node) -> NodeParams:
     for name, (default, description) in PARAMETERS.items():
         ptype = _parameter_type(default)
         # Doubles accept integer overrides (``-p sync_tolerance:=1``): dynamic typing, checked in _coerce.
-        descriptor = ParameterDescriptor(description=description, read_only=True,
-                                         dynamic_typing=ptype in (Parameter.Type.DOUBLE, Parameter.Type.DOUBLE_ARRAY))
+        descriptor = _descriptor(name, description, ptype)
         try:
             param = node.declare_parameter(name, default, descriptor)
         except Exception as exc:  # rclpy raises several types (InvalidParameterTypeException, ...)
             raise ParameterError(f"parameter '{name}': {exc}") from exc
         values[name] = _coerce(name, param.value, default)
+    return validate(values)
+
+
+def _descriptor(name: str, description: str, ptype: Parameter.Type) -> ParameterDescriptor:
+    """The descriptor of one parameter: read-only unless in RUNTIME_PARAMETERS (then with its range)."""
+    dynamic = name in RUNTIME_PARAMETERS
+    descriptor = ParameterDescriptor(
+        description=description if dynamic else f"{description} ({READ_ONLY_REASON})", read_only=not dynamic,
+        dynamic_typing=ptype in (Parameter.Type.DOUBLE, Parameter.Type.DOUBLE_ARRAY))
+    bounds = RUNTIME_PARAMETERS.get(name)
+    if bounds is not None and ptype == Parameter.Type.INTEGER:
+        descriptor.integer_range = [IntegerRange(from_value=int(bounds[0]), to_value=int(bounds[1]), step=1)]
+    elif bounds is not None:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=float(bounds[0]), to_value=float(bounds[1]),
+                                                              step=0.0)]
+    return descriptor
+
+
+def apply_runtime_changes(params: NodeParams, changes: dict[str, object]) -> NodeParams:
+    """``params`` with run-time changes applied (names of RUNTIME_PARAMETERS), validated as at start-up.
+
+    Raises:
+        ParameterError: a read-only parameter, a value of the wrong type, or a value :func:`validate` refuses.
+    """
+    values = {name: list(v) if isinstance(v, tuple) else v for name, v in vars(params).items()}
+    for name, value in changes.items():
+        if name not in PARAMETERS:
+            raise ParameterError(f"parameter '{name}' does not exist")
+        if name not in RUNTIME_PARAMETERS:
+            raise ParameterError(f"parameter '{name}' is {READ_ONLY_REASON}")
+        values[name] = _coerce(name, value, PARAMETERS[name][0])
     return validate(values)
 
 
@@ -313,6 +365,9 @@ def validate(values: dict[str, object]) -> NodeParams:
                              f"preset's), got {size}")
     if not v["base_frame"]:
         raise ParameterError("parameter 'base_frame' must not be empty")
+    if v["output_frame"] not in (v["base_frame"], v["odom_frame"]):
+        raise ParameterError(f"parameter 'output_frame' must be base_frame ({v['base_frame']!r}) or odom_frame "
+                             f"({v['odom_frame']!r}), got {v['output_frame']!r}")
 
     params = NodeParams(**{k: tuple(x) if isinstance(x, list) else x for k, x in v.items()})  # type: ignore[arg-type]
     cfg = model_config(params)  # raises ParameterError for overrides the model rejects
@@ -417,6 +472,6 @@ def horizon_topic_suffix(horizon_s: float) -> str:
     return f"t{int(round(horizon_s * 1000)):04d}ms"
 
 
-__all__ = ["CAMERA_CHANNELS", "PARAMETERS", "NodeParams", "ParameterError", "declare_node_params", "validate",
+__all__ = ["CAMERA_CHANNELS", "PARAMETERS", "RUNTIME_PARAMETERS", "apply_runtime_changes", "NodeParams", "ParameterError", "declare_node_params", "validate",
            "model_config", "output_grid", "horizon_topic_suffix", "SHIPPED_MODEL", "shipped_checkpoint",
            "resolve_checkpoint", "is_shipped_config"]

@@ -96,8 +96,13 @@ gem_node:
     inference_rate: 2.0
     # Ego frame id: output clouds, plan and markers are in it.
     base_frame: base_link
-    # Frame id of the odometry pose (informational).
+    # Frame id of the odometry pose (the frame output_frame may select).
     odom_frame: odom
+    # Frame of the occupancy clouds and the query service's cloud, always at the observation stamp their
+    # header carries: base_frame (default: the ego frame at the observation, the frame the plan is in;
+    # static voxels stay put over the horizon, only moving objects move) or odom_frame (the same points
+    # moved by the odometry pose at the observation). Either way TF draws every horizon where it belongs.
+    output_frame: base_link
     # s: the 6 camera stamps of a synchronised frame span at most this.
     sync_tolerance: 0.05
     # s of history kept (frames older than newest - history_length are dropped); must cover the model's
