@@ -16,8 +16,9 @@ Steps (every ROS piece is a real process on a private, localhost-only graph):
    node lose camera frames (and so keyframes) on a loaded 2-core machine.
 4. After the bag, ``~/query_occupancy`` is called at t = 0.8, 1.37 and 2.6 s on the node's latest world.
 5. ``<out>/`` receives the pictures and the numbers (see :data:`OUTPUT_FILES`): forecast vs ground truth
-   per horizon (ground truth = the ``/occ3d/ground_truth`` stamped observation + t, scored in the
-   camera-visible voxels), the Gaussian primitives with velocity arrows, the plan over the forecast,
+   per horizon (ground truth = the ``/occ3d/ground_truth`` stamped observation + t, in the ego frame at
+   that time: each cloud, published in base_link at the observation, is moved there through the recorded
+   odometry (:func:`in_forecast_frames`); scored in the camera-visible voxels), the Gaussian primitives with velocity arrows, the plan over the forecast,
    the service answers, ``summary.md`` and ``metrics.json``.
 
 The picture and scoring functions (the first half of this module) need no ROS graph and are tested in
@@ -590,6 +591,32 @@ def decode_forecasts(rec: Recorder) -> list[Forecast]:
     return [out[k] for k in sorted(out)]
 
 
+def in_forecast_frames(forecasts: Sequence[Forecast], odom: list[tuple[int, np.ndarray]],
+                       tolerance_ns: int = 60_000_000) -> list[Forecast]:
+    """The forecasts with each cloud moved from the frame its header names (base_link at the observation) into
+    the ego frame at observation + t, where Occ3D's forecasting ground truth lives, through the odometry poses
+    at both stamps (scoring converts, the messages don't). A cloud without both poses is left out.
+
+    Args:
+        forecasts: decoded forecasts (clouds in base_link at the observation).
+        odom: [(stamp ns, [4, 4] base -> odom)], sorted (:func:`decode_odometry`).
+    """
+    stamps = [s for s, _ in odom]
+    poses = dict(odom)
+    out = []
+    for fc in forecasts:
+        now = match_stamp(stamps, fc.observation_ns, tolerance_ns)
+        moved = Forecast(fc.observation_ns, plan=fc.plan, gaussians=fc.gaussians)
+        for h, (xyz, labels) in fc.clouds.items():
+            later = match_stamp(stamps, fc.observation_ns + int(round(h * NS)), tolerance_ns)
+            if now is None or later is None:
+                continue
+            tf = np.linalg.inv(poses[later]) @ poses[now]              # ego at observation -> ego at obs + t
+            moved.clouds[h] = ((np.asarray(xyz, np.float64) @ tf[:3, :3].T + tf[:3, 3]).astype(np.float32), labels)
+        out.append(moved)
+    return out
+
+
 def decode_odometry(rec: Recorder) -> list[tuple[int, np.ndarray]]:
     """[(odom stamp ns, [4, 4] base -> odom)] of the recorded /odom, sorted by stamp."""
     from gem_ros.conversions import odometry_to_pose, stamp_to_ns
@@ -755,8 +782,9 @@ def run(args: argparse.Namespace) -> dict:
     print(f"gem-demo: scoring {len(forecasts)} forecasts against {len(truth)} ground-truth keyframes", flush=True)
     if not truth:
         raise DemoError(f"bag {bag} holds no /occ3d/ground_truth message to score against")
-    scores = score_forecasts(forecasts, truth)
-    metrics_info = write_pictures(out, forecasts, truth, odom, queries)
+    scored = in_forecast_frames(forecasts, odom)
+    scores = score_forecasts(scored, truth)
+    metrics_info = write_pictures(out, forecasts, truth, odom, queries, scored)
     n_kf = bag_info(bag)[0]
     info = {
         "checkpoint": str(checkpoint), "bag": str(bag), "rate": args.rate, "bag_keyframes": n_kf,
@@ -777,8 +805,13 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: list,
-                   queries: Sequence[dict]) -> dict[str, Any]:
-    """Write the PNGs; returns extra numbers for metrics.json (picked observation, plan L2)."""
+                   queries: Sequence[dict], scored: Sequence[Forecast] | None = None) -> dict[str, Any]:
+    """Write the PNGs; returns extra numbers for metrics.json (picked observation, plan L2).
+
+    ``scored``: the same forecasts with the clouds in the ground truth's frames (:func:`in_forecast_frames`),
+    drawn beside the ground truth; the plan picture draws the published cloud, in the plan's frame.
+    """
+    in_gt_frame = {fc.observation_ns: fc for fc in (scored if scored is not None else forecasts)}
     stamps = sorted(truth)
     complete = [fc for fc in forecasts
                 if all(match_stamp(stamps, fc.observation_ns + int(round(h * NS))) is not None for h in HORIZONS)
@@ -793,7 +826,9 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
         if gt_ns is None or h not in pick.clouds:
             continue
         gt, mask = truth[gt_ns]
-        pred = points_to_labels(*pick.clouds[h])
+        if h not in in_gt_frame[pick.observation_ns].clouds:
+            continue
+        pred = points_to_labels(*in_gt_frame[pick.observation_ns].clouds[h])
         img, _, _ = forecast_picture(pred, gt, mask, h, title=f"(observation at {obs_s:.1f} s of the bag)")
         save_png(out / f"forecast_t{int(round(h * 1000)):04d}ms.png", img)
     if pick.gaussians is not None:

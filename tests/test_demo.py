@@ -200,3 +200,19 @@ def test_gaussians_picture_keeps_dynamic_primitives_first():
     cx, cy = int((8.0 - 6.0) / 0.4 * 4), int((8.0 + 6.0) / 0.4 * 4)   # (col, row) of (-6, 6) m
     patch = body[cy - 7:cy + 8, cx - 7:cx + 8].reshape(-1, 3).astype(int)
     assert (np.abs(patch - CLASS_COLORS[CAR]).max(axis=1) < 60).any()
+
+
+def test_in_forecast_frames_moves_clouds_by_the_ego_motion():
+    # the ego drives 5 m/s along x and turns 90° by t = 1 s: a point 10 m ahead of the observed ego is, in the
+    # ego frame at t = 1 s (at x = 5, y = 0 in odom, heading +y), at x = 0, y = -5 (behind is -x, right is -y)
+    def pose(x: float, y: float, yaw: float) -> np.ndarray:
+        m = np.eye(4)
+        m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        m[:2, 3] = x, y
+        return m
+    odom = [(0, pose(0, 0, 0)), (NS // 2, pose(2.5, 0, 0.3)), (NS, pose(5, 0, math.pi / 2))]
+    fc = demo.Forecast(0, clouds={1.0: (np.array([[10.0, 0.0, 1.0]], np.float32), np.array([CAR])),
+                                  2.0: (np.array([[1.0, 0.0, 0.0]], np.float32), np.array([CAR]))})
+    (moved,) = demo.in_forecast_frames([fc], odom)
+    np.testing.assert_allclose(moved.clouds[1.0][0], [[0.0, -5.0, 1.0]], atol=1e-5)
+    assert 2.0 not in moved.clouds  # no odometry at t = 2 s: left out, not scored in the wrong frame

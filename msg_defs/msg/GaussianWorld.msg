@@ -5,7 +5,10 @@
 #   cov        = R S S^T R^T   (R from rotations, S = diag(scales)), the same at every t
 #   opacity(t) = opacity * exp(-(t - t_anchor)^2 / (2 sigma_t^2))
 # and splat it: occupancy(x) = 1 - prod_i (1 - opacity_i(t) g_i(x)).
-# The world at t is expressed in the ego frame at time t (static primitives carry an ego-induced velocity).
+# mean(t) above is in the ego frame at time t (static primitives carry an ego-induced velocity vel_ego).
+# In the ego frame at the observation (header.frame_id at header.stamp, where TF puts it) the primitive is at
+#   mean_obs(t) = means - (vel_ego + alpha * vel_dyn) * t_anchor + alpha * vel_dyn * t
+# (the static world stays put, only dynamic motion remains): what gem_node's occupancy clouds show.
 
 # stamp: the observation the world was inferred from (t = 0); frame_id: the ego frame (base_link).
 std_msgs/Header header
@@ -14,7 +17,7 @@ uint32 num_gaussians      # Q
 float32 horizon           # s: the forecast horizon the model was trained for (queries in [0, horizon])
 string[] class_names      # C names, Occ3D order (index 17 = free)
 
-float32[] means           # [Q*3] spatial mean mu_s (x, y, z), m, ego frame at t = 0
+float32[] means           # [Q*3] spatial mean mu_s (x, y, z), m: position at t = t_anchor, ego frame at t_anchor
 float32[] t_anchor        # [Q]   temporal anchor mu_t, s after header.stamp
 float32[] vel_ego         # [Q*3] ego-induced (scene) velocity (vx, vy, 0), m/s
 float32[] vel_dyn         # [Q*3] dynamic velocity (vx, vy, 0), m/s, scaled by alpha
