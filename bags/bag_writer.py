@@ -12,10 +12,28 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal
 
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
 from bags.messages import serialize
+from bags.topics import TF_STATIC_TOPIC
 from bags.typestore import bag_typestore
+
+
+def offered_qos(topic: str) -> Qos:
+    """The QoS a bag topic was published with, as metadata.yaml's ``offered_qos_profiles`` records it.
+
+    ``ros2 bag play`` republishes each topic with its recorded offer: ``/tf_static`` reliable + transient local
+    (depth 1), so that late-joining transient-local subscribers (gem_node, RViz, tf2) still receive the
+    extrinsics; every other topic reliable + volatile, depth 10, as a driver records it. Durations 0 = the
+    middleware default (infinite).
+    """
+    zero = QosTime(sec=0, nsec=0)
+    latched = topic == TF_STATIC_TOPIC
+    return Qos(history=QosHistory.KEEP_LAST, depth=1 if latched else 10, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+               deadline=zero, lifespan=zero, liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=zero,
+               avoid_ros_namespace_conventions=False)
 
 STORAGE_PLUGINS: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 
@@ -65,7 +83,8 @@ class AtomicBagWriter:
         """Register a topic of ``msgtype`` (e.g. ``"sensor_msgs/msg/Image"``); idempotent."""
         if topic not in self._connections:
             assert self._writer is not None, "AtomicBagWriter used outside its with-block"
-            self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=bag_typestore())
+            self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=bag_typestore(),
+                                                                   offered_qos_profiles=[offered_qos(topic)])
             self.message_counts[topic] = 0
 
     def write(self, topic: str, stamp_ns: int, msg: Any) -> None:
@@ -95,4 +114,4 @@ class AtomicBagWriter:
             shutil.rmtree(self.partial_root, ignore_errors=True)
 
 
-__all__ = ["AtomicBagWriter", "STORAGE_PLUGINS"]
+__all__ = ["AtomicBagWriter", "STORAGE_PLUGINS", "offered_qos"]

@@ -232,3 +232,25 @@ def test_unknown_scene_and_existing_bag(dataset: Path, tmp_path: Path, capsys: p
     assert "exists already" in capsys.readouterr().err
     assert convert(dataset, tmp_path, "--scenes", "scene-0001", "--overwrite") == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene-0001"]
+
+
+def test_metadata_offers_the_recorded_qos(compressed_bag: Path) -> None:
+    """ros2 bag play republishes with the offered QoS of metadata.yaml: /tf_static must be transient local
+    (else RViz, tf2 and gem_node, all transient-local subscribers, never receive it), the rest reliable."""
+    import yaml
+
+    meta = yaml.safe_load((compressed_bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    offered = {}
+    for entry in meta["topics_with_message_count"]:
+        qos = entry["topic_metadata"]["offered_qos_profiles"]
+        offered[entry["topic_metadata"]["name"]] = yaml.safe_load(qos) if isinstance(qos, str) else qos
+    assert set(offered) >= {TF_STATIC_TOPIC, TF_TOPIC, ODOM_TOPIC}
+    for topic, profiles in offered.items():
+        assert len(profiles) == 1, (topic, profiles)
+        (p,) = profiles
+        assert p["reliability"] == "reliable" and p["history"] == "keep_last", (topic, p)
+        assert p["durability"] == ("transient_local" if topic == TF_STATIC_TOPIC else "volatile"), (topic, p)
+    # rosbags reads the offer back as a Qos (what a player sees)
+    with AnyReader([compressed_bag], default_typestore=bag_typestore()) as reader:
+        (conn,) = [c for c in reader.connections if c.topic == TF_STATIC_TOPIC]
+        assert conn.ext.offered_qos_profiles[0].durability.name == "TRANSIENT_LOCAL"
