@@ -17,10 +17,19 @@
   <depend>diagnostic_msgs</depend>
   <depend>builtin_interfaces</depend>
   <depend>rosgraph_msgs</depend>
+  <depend>rcl_interfaces</depend>
+  <depend>tf2_msgs</depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <!-- torch: the CPU or CUDA wheel of the README's venv route is the tested one; skip this key there
+       (rosdep install: skip-keys python3-torch) -->
+  <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 
