@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import hashlib
 import importlib.util
 import math
 import sys
@@ -53,9 +54,22 @@ from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
 from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
                             horizon_topic_suffix, is_shipped_config, model_config, output_grid)
+from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
+DIAG_WINDOW_S = 10.0  # s over which /diagnostics judges rejections and the output rate
+
+
+def _file_sha256(path: str) -> str:
+    """sha256 hex digest of a file ('' for no path)."""
+    if not path:
+        return ""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _release_free_memory() -> None:
@@ -338,6 +352,10 @@ class GemNode(Node):
         self.forecast: Forecast | None = None
         self.last_outputs: list[str] = []         # what the last inference computed and published
         self.last_stages: dict[str, float] = {}   # seconds per stage of the last inference
+        # /diagnostics levels say how things are now: counters are looked at over the last DIAG_WINDOW_S
+        self.reject_window = CounterWindow(DIAG_WINDOW_S)
+        self.output_window = CounterWindow(DIAG_WINDOW_S)
+        self.checkpoint_sha256 = _file_sha256(self.p.checkpoint)
 
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
@@ -378,6 +396,8 @@ class GemNode(Node):
         if self.p.inference_trigger == "fixed_rate":
             self.create_timer(1.0 / self.p.inference_rate, self._trigger, callback_group=timers)
 
+        log.info(f"gem_node checkpoint: {self.p.checkpoint or '(none: randomly initialised)'}"
+                 + (f" (sha256 {self.checkpoint_sha256[:16]})" if self.checkpoint_sha256 else ""))
         log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
                  f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}, "
                  f"{self.runner.runtime}), "
@@ -585,6 +605,10 @@ class GemNode(Node):
                     self._reject(exc, self._camera_of(exc))
                     self._drop_frames(frames)
             except Exception as exc:  # the node must keep running; the failure is counted and logged
+                if not self.context.ok():  # Ctrl-C mid-inference: rclpy shut down under a publish; just stop
+                    with self.lock:
+                        jobs, self._jobs = self._jobs, []
+                    break
                 with self.lock:
                     self.rejected[RejectReason.INFERENCE_FAILED] += 1
                 self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
@@ -793,16 +817,26 @@ class GemNode(Node):
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
             }
+            values["checkpoint"] = self.p.checkpoint
+            values["checkpoint_sha256"] = self.checkpoint_sha256
+            inferences, has_forecast = self.inferences, self.forecast is not None
         for reason in RejectReason:
             values[f"rejected.{reason.value}"] = str(rejected.get(reason, 0))
-        level, message = DiagnosticStatus.OK, "running"
-        if stale:
-            level, message = DiagnosticStatus.WARN, f"no inference possible: stale cameras {', '.join(stale)}"
-        elif sum(rejected.values()):
-            level, message = DiagnosticStatus.WARN, "some inputs rejected: " + ", ".join(
-                f"{r.value}={c}" for r, c in rejected.items() if c)
-        statuses = [DiagnosticStatus(level=level, name="gem_node: pipeline", message=message, hardware_id="gem_node",
-                                     values=[KeyValue(key=k, value=v) for k, v in values.items()])]
+        now = time.monotonic()
+        recent = self.reject_window.update(now, {r.value: c for r, c in rejected.items()})
+        level, message = pipeline_level(stale, len(self.camera_names), recent, has_forecast, DIAG_WINDOW_S)
+        produced = self.output_window.update(now, {"forecasts": inferences}).get("forecasts", 0)
+        window = min(DIAG_WINDOW_S, max(now - self.started, 1e-3))
+        expected = self.p.keyframe_rate if self.p.inference_trigger == "keyframe" else self.p.inference_rate
+        rate, rate_message, hz = rate_level(produced, window, expected, len(stale) < len(self.camera_names))
+        statuses = [DiagnosticStatus(level=bytes([level]), name="gem_node: pipeline", message=message,
+                                     hardware_id="gem_node",
+                                     values=[KeyValue(key=k, value=v) for k, v in values.items()]),
+                    DiagnosticStatus(level=bytes([rate]), name="gem_node: output rate", message=rate_message,
+                                     hardware_id="gem_node",
+                                     values=[KeyValue(key="forecast_hz", value=f"{hz:.2f}"),
+                                             KeyValue(key="expected_hz", value=f"{expected:g}"),
+                                             KeyValue(key="window_s", value=f"{window:g}")])]
         for cam, name in enumerate(self.camera_names):
             cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}
             is_stale = name in stale
