@@ -58,7 +58,6 @@ from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
-DIAG_WINDOW_S = 10.0  # s over which /diagnostics judges rejections and the output rate
 
 
 def _file_sha256(path: str) -> str:
@@ -352,9 +351,10 @@ class GemNode(Node):
         self.forecast: Forecast | None = None
         self.last_outputs: list[str] = []         # what the last inference computed and published
         self.last_stages: dict[str, float] = {}   # seconds per stage of the last inference
-        # /diagnostics levels say how things are now: counters are looked at over the last DIAG_WINDOW_S
-        self.reject_window = CounterWindow(DIAG_WINDOW_S)
-        self.output_window = CounterWindow(DIAG_WINDOW_S)
+        # /diagnostics levels say how things are now: counters are looked at over the last diagnostics_window
+        self.reject_window = CounterWindow(self.p.diagnostics_window)
+        self.output_window = CounterWindow(self.p.diagnostics_window)
+        self.camera_window = CounterWindow(self.p.diagnostics_window)
         self.checkpoint_sha256 = _file_sha256(self.p.checkpoint)
 
         inputs = MutuallyExclusiveCallbackGroup()
@@ -824,9 +824,9 @@ class GemNode(Node):
             values[f"rejected.{reason.value}"] = str(rejected.get(reason, 0))
         now = time.monotonic()
         recent = self.reject_window.update(now, {r.value: c for r, c in rejected.items()})
-        level, message = pipeline_level(stale, len(self.camera_names), recent, has_forecast, DIAG_WINDOW_S)
+        level, message = pipeline_level(stale, len(self.camera_names), recent, has_forecast, self.p.diagnostics_window)
         produced = self.output_window.update(now, {"forecasts": inferences}).get("forecasts", 0)
-        window = min(DIAG_WINDOW_S, max(now - self.started, 1e-3))
+        window = min(self.p.diagnostics_window, max(now - self.started, 1e-3))
         expected = self.p.keyframe_rate if self.p.inference_trigger == "keyframe" else self.p.inference_rate
         rate, rate_message, hz = rate_level(produced, window, expected, len(stale) < len(self.camera_names))
         statuses = [DiagnosticStatus(level=bytes([level]), name="gem_node: pipeline", message=message,
@@ -837,13 +837,17 @@ class GemNode(Node):
                                      values=[KeyValue(key="forecast_hz", value=f"{hz:.2f}"),
                                              KeyValue(key="expected_hz", value=f"{expected:g}"),
                                              KeyValue(key="window_s", value=f"{window:g}")])]
+        recent_by_camera = self.camera_window.update(now, {f"{ci}:{r.value}": c for (ci, r), c in by_camera.items()})
         for cam, name in enumerate(self.camera_names):
-            cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}
+            cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}   # since start
+            cam_recent = [k for k in recent_by_camera if k.startswith(f"{cam}:")]
             is_stale = name in stale
             statuses.append(DiagnosticStatus(
-                level=DiagnosticStatus.WARN if (is_stale or cam_counts) else DiagnosticStatus.OK,
+                level=DiagnosticStatus.STALE if is_stale else (DiagnosticStatus.WARN if cam_recent
+                                                               else DiagnosticStatus.OK),
                 name=f"gem_node: camera {name}", hardware_id=name,
-                message="stale: no messages" if is_stale else ("rejected inputs" if cam_counts else "ok"),
+                message="stale: no messages" if is_stale else (
+                    f"inputs rejected in the last {self.p.diagnostics_window:g} s" if cam_recent else "ok"),
                 values=[KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in cam_counts.items()]
                 + [KeyValue(key="stale", value=str(is_stale).lower())]))
         self.diag_pub.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()), status=statuses))

@@ -136,6 +136,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "time_jump_threshold": (1.0, "s: a stamp this far behind the newest one seen is a time jump backwards "
                                  "(e.g. a bag loop): the history is reset."),
     "diagnostics_period": (1.0, "s between /diagnostics messages."),
+    "diagnostics_window": (10.0, "s of the past that /diagnostics levels judge (rejected inputs, output rate): a "
+                                 "fault raises WARN and the level returns to OK once this long has passed "
+                                 "without it, as diagnostic_updater's windowed statuses do."),
 }
 
 
@@ -197,6 +200,7 @@ class NodeParams:
     camera_timeout: float
     time_jump_threshold: float
     diagnostics_period: float
+    diagnostics_window: float
 
 
 def _parameter_type(default: object) -> Parameter.Type:
@@ -343,7 +347,8 @@ def validate(values: dict[str, object]) -> NodeParams:
     except ValueError as exc:
         raise ParameterError(f"parameter 'encoder_precision': {exc}") from None
     for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
-                "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period"):
+                "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period",
+                "diagnostics_window"):
         x = float(v[key])  # type: ignore[arg-type]
         if not (math.isfinite(x) and x > 0):
             raise ParameterError(f"parameter '{key}' must be a positive finite number, got {v[key]!r}")

@@ -137,3 +137,7 @@ gem_node:
     time_jump_threshold: 1.0
     # s between /diagnostics messages.
     diagnostics_period: 1.0
+    # s of the past that /diagnostics levels judge (rejected inputs, output rate): a fault raises WARN and
+    # the level returns to OK once this long has passed without it, as diagnostic_updater's windowed
+    # statuses do.
+    diagnostics_window: 10.0
