@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from pathlib import Path as FilePath
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -58,6 +59,18 @@ from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
+
+
+def _model_card(checkpoint: str) -> str:
+    """The title of the MODEL_CARD.md beside ``checkpoint`` when it describes that file, else ''."""
+    if not checkpoint:
+        return ""
+    card = FilePath(checkpoint).with_name("MODEL_CARD.md")
+    try:
+        title = card.read_text(encoding="utf-8").splitlines()[0].lstrip("# ").strip()
+    except (OSError, IndexError, UnicodeDecodeError):
+        return ""
+    return f"{card}: {title}" if FilePath(checkpoint).name in title else ""
 
 
 def _file_sha256(path: str) -> str:
@@ -356,6 +369,7 @@ class GemNode(Node):
         self.output_window = CounterWindow(self.p.diagnostics_window)
         self.camera_window = CounterWindow(self.p.diagnostics_window)
         self.checkpoint_sha256 = _file_sha256(self.p.checkpoint)
+        self.model_card = _model_card(self.p.checkpoint)
 
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
@@ -397,7 +411,8 @@ class GemNode(Node):
             self.create_timer(1.0 / self.p.inference_rate, self._trigger, callback_group=timers)
 
         log.info(f"gem_node checkpoint: {self.p.checkpoint or '(none: randomly initialised)'}"
-                 + (f" (sha256 {self.checkpoint_sha256[:16]})" if self.checkpoint_sha256 else ""))
+                 + (f" (sha256 {self.checkpoint_sha256[:16]})" if self.checkpoint_sha256 else "")
+                 + (f", model card {self.model_card}" if self.model_card else ""))
         log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
                  f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}, "
                  f"{self.runner.runtime}), "
@@ -819,6 +834,7 @@ class GemNode(Node):
             }
             values["checkpoint"] = self.p.checkpoint
             values["checkpoint_sha256"] = self.checkpoint_sha256
+            values["model_card"] = self.model_card
             inferences, has_forecast = self.inferences, self.forecast is not None
         for reason in RejectReason:
             values[f"rejected.{reason.value}"] = str(rejected.get(reason, 0))

@@ -78,6 +78,7 @@ def forecast_run():
     probe = GraphProbe(domain)
     try:
         probe.subscribe(PointCloud2, CLOUD)
+        probe.subscribe_diagnostics()
         assert probe.wait_for_inputs_matched(45.0), node.output()
         for cam, c in enumerate(CAMERA_CHANNELS):                    # K before the first image
             probe.info_pubs[cam].publish(inputs[f"/{c}/camera_info"][0][1])
@@ -143,3 +144,18 @@ def test_query_and_odom_output_frame(forecast_run):
     a, b = read_occupancy_cloud(base.occupancy)["xyz"], read_occupancy_cloud(odom.occupancy)["xyz"]
     assert len(a) == len(b) > 0
     np.testing.assert_allclose(b, a @ pose[:3, :3].T + pose[:3, 3], atol=1e-3)
+
+
+def test_loaded_checkpoint_in_log_and_diagnostics(forecast_run):
+    import hashlib
+
+    from gem_ros.harness import diagnostic_values
+
+    node, probe, *_ = forecast_run
+    shipped = shipped_checkpoint()
+    digest = hashlib.sha256(shipped.read_bytes()).hexdigest()
+    assert probe.wait_for(lambda: bool(probe.received["/diagnostics"]), 20.0)
+    values = diagnostic_values(probe.received["/diagnostics"][-1])
+    assert values["checkpoint"] == str(shipped) and values["checkpoint_sha256"] == digest, values
+    assert values["model_card"].endswith("Model card: `gem_small_synth.pt`"), values
+    assert f"gem_node checkpoint: {shipped} (sha256 {digest[:16]})" in node.output()
