@@ -3,10 +3,13 @@
 Each bag holds, with header stamps equal to bag timestamps (dataset µs -> ns):
   * ``/<channel>/image_raw/compressed`` (CompressedImage, the stored JPEG bytes, format "jpeg") or, with
     ``--raw-images``, ``/<channel>/image_raw`` (Image bgr8); and ``/<channel>/camera_info`` — for every
-    camera sample_data (keyframes and sweeps);
-  * ``/tf_static``: one TFMessage base_link -> every sensor frame, stamped at the scene's first time;
+    camera sample_data (keyframes and sweeps), in the camera's REP 103 optical frame ``<channel>_optical_frame``;
+  * ``/tf_static``: one TFMessage base_link -> every sensor frame (cameras: base_link -> ``<channel>`` body
+    frame -> ``<channel>_optical_frame``), stamped at the scene's first time;
   * ``/odom`` (Odometry odom -> base_link, body-frame twist) and ``/tf`` odom -> base_link, from every
-    sample_data's ego pose, deduplicated and sorted;
+    sample_data's ego pose, deduplicated and sorted. nuScenes' ego poses are localised against its maps
+    (drift-free, continuous): they serve as odom (REP 105: continuous, locally accurate), and no map frame
+    is published, since gem_node only needs a smooth ego pose over its 2 s of history;
   * ``/lidar_top/points`` (PointCloud2 x, y, z, intensity, ring; frame lidar_top) when LIDAR_TOP exists;
   * ``/occ3d/ground_truth`` (PointCloud2 of voxel centres x, y, z float32 + label uint8 + visible uint8 =
     mask_camera; frame base_link; stamped at the keyframe's LIDAR_TOP time) when ``gts/<scene>/`` exists.
@@ -30,20 +33,23 @@ from typing import Any
 
 import cv2
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from bags import messages as m
 from bags.bag_writer import STORAGE_PLUGINS, AtomicBagWriter
 from bags.nuscenes_scene import SceneStreams, SensorFrame, gather_scene
-from bags.topics import (BASE_FRAME, LIDAR_CHANNEL, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_FRAME, ODOM_TOPIC,
-                         TF_STATIC_TOPIC, TF_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
-                         raw_image_topic)
+from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, LIDAR_CHANNEL, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_FRAME,
+                         ODOM_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
+                         optical_frame_id, raw_image_topic)
 from gem_core.classes import FREE
+from gem_core.geometry import quat_to_rotmat, rotmat_to_quat
+from gem_ros.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ
 from gem_core.config import OCC3D_GRID
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
 from gem_core.data.occ3d import Occ3DFormatError, load_labels, voxel_centres
 
-CONVERTER_VERSION = "1"
+CONVERTER_VERSION = "2"  # 2: REP 103 optical camera frames, offered QoS in metadata.yaml
 
 
 class ConversionError(RuntimeError):
@@ -165,7 +171,7 @@ def camera_messages(f: SensorFrame, frame: str, k: np.ndarray, raw_images: bool)
 def _camera_events(streams: SceneStreams, opts: ConvertOptions) -> list[Event]:
     events: list[Event] = []
     for channel, frames in streams.cameras.items():
-        frame = frame_id(channel)
+        frame = optical_frame_id(channel)  # REP 103: images and CameraInfo in the optical frame
         k = streams.extrinsics[channel].camera_intrinsic
         image_topic = raw_image_topic(channel) if opts.raw_images else compressed_image_topic(channel)
         info_topic = camera_info_topic(channel)
@@ -221,9 +227,21 @@ def _occ3d_events(streams: SceneStreams) -> list[Event]:
 
 
 def _static_tf(streams: SceneStreams) -> Any:
+    """base_link -> each sensor. A camera's calibrated_sensor pose is its optical frame's (nuScenes camera
+    coordinates are x right, y down, z forward): REP 103 hangs it as base_link -> cam_x (body frame: x forward,
+    y left, z up) -> cam_x_optical_frame (the fixed OPTICAL_IN_BODY rotation)."""
     ns = streams.first_stamp_ns
-    return m.tf_message([m.transform_stamped(ns, BASE_FRAME, frame_id(ch), ex.translation, ex.rotation_wxyz)
-                         for ch, ex in sorted(streams.extrinsics.items())])
+    transforms = []
+    for ch, ex in sorted(streams.extrinsics.items()):
+        if ch not in CAMERA_CHANNELS:
+            transforms.append(m.transform_stamped(ns, BASE_FRAME, frame_id(ch), ex.translation, ex.rotation_wxyz))
+            continue
+        optical = quat_to_rotmat(torch.tensor(ex.rotation_wxyz, dtype=torch.float64)).numpy()
+        body = rotmat_to_quat(torch.from_numpy(optical @ OPTICAL_IN_BODY.T)).tolist()
+        transforms.append(m.transform_stamped(ns, BASE_FRAME, frame_id(ch), ex.translation, body))
+        transforms.append(m.transform_stamped(ns, frame_id(ch), optical_frame_id(ch), (0.0, 0.0, 0.0),
+                                              OPTICAL_IN_BODY_WXYZ))
+    return m.tf_message(transforms)
 
 
 def convert_scene(tables: NuScenesTables, scene_name: str, out_dir: Path, opts: ConvertOptions) -> Path:

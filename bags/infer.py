@@ -38,7 +38,7 @@ from bags import messages as m
 from bags.bag_writer import AtomicBagWriter
 from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
                          ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
-                         occupancy_topic, raw_image_topic)
+                         occupancy_topic, optical_frame_id, raw_image_topic)
 from bags.typestore import bag_typestore
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
 from gem_core.classes import CLASS_NAMES, FREE
@@ -48,6 +48,7 @@ from gem_core.data.nuscenes import pose_matrix
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_ros.errors import InputRejected, RejectReason
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
+from gem_ros.tf_tree import StaticTransforms
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
 GT_MATCH_NS = 100_000_000
@@ -122,15 +123,14 @@ def read_context(reader: AnyReader) -> BagContext:
     wanted = [topics[t] for t in [TF_STATIC_TOPIC, ODOM_TOPIC, OCC3D_GT_TOPIC] + [camera_info_topic(c)
                                                                                for c in CAMERA_CHANNELS]
               if t in topics]
-    cam_to_ego: dict[str, np.ndarray] = {}
+    static = StaticTransforms()
     intrinsics: dict[str, np.ndarray] = {}
     stamps, poses, twists, gt = [], [], [], {}
     for conn, ts, raw in reader.messages(connections=wanted):
         msg = reader.deserialize(raw, conn.msgtype)
         if conn.topic == TF_STATIC_TOPIC:
             for tf in msg.transforms:
-                if tf.header.frame_id == BASE_FRAME:
-                    cam_to_ego[tf.child_frame_id] = m.transform_to_matrix(tf)
+                static.add(tf.header.frame_id, tf.child_frame_id, m.transform_to_matrix(tf))
         elif conn.topic == ODOM_TOPIC:
             t, q = m.odometry_pose(msg)
             stamps.append(m.stamp_to_ns(msg.header.stamp))
@@ -142,9 +142,19 @@ def read_context(reader: AnyReader) -> BagContext:
         else:
             channel = conn.topic.split("/")[1].upper()
             intrinsics[channel] = m.camera_info_matrix(msg)
+    # REP 103: base_link -> cam_x -> cam_x_optical_frame; bags of converter version 1 had the optical pose
+    # directly under the body name
+    cam_to_ego: dict[str, np.ndarray] = {}
+    for c in CAMERA_CHANNELS:
+        found = static.lookup(BASE_FRAME, optical_frame_id(c))
+        if found is None and static.lookup(frame_id(c), optical_frame_id(c)) is None:
+            found = static.lookup(BASE_FRAME, frame_id(c))
+        if found is not None:
+            cam_to_ego[frame_id(c)] = found
     missing_tf = [c for c in CAMERA_CHANNELS if frame_id(c) not in cam_to_ego]
     if missing_tf:
-        raise BagInputError(f"{TF_STATIC_TOPIC} has no base_link -> {[frame_id(c) for c in missing_tf]} transform")
+        raise BagInputError(f"{TF_STATIC_TOPIC} has no base_link -> {[optical_frame_id(c) for c in missing_tf]} "
+                            f"transform")
     missing_k = [c for c in CAMERA_CHANNELS if c not in intrinsics]
     if missing_k:
         raise BagInputError(f"bag has no CameraInfo on {[camera_info_topic(c) for c in missing_k]}")

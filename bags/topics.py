@@ -42,6 +42,12 @@ def frame_id(channel: str) -> str:
     return channel.lower()
 
 
+def optical_frame_id(channel: str) -> str:
+    """REP 103 optical frame of a camera channel (x right, y down, z forward; the frame of its images and
+    CameraInfo): ``"CAM_FRONT"`` -> ``"cam_front_optical_frame"``, a child of the body frame ``cam_front``."""
+    return f"{channel.lower()}_optical_frame"
+
+
 def compressed_image_topic(channel: str) -> str:
     """``/<channel>/image_raw/compressed`` (sensor_msgs/CompressedImage)."""
     return f"/{channel.lower()}/image_raw/compressed"
@@ -73,6 +79,6 @@ __all__ = [
     "CAMERA_CHANNELS", "LIDAR_CHANNEL", "ODOM_FRAME", "BASE_FRAME", "TF_TOPIC", "TF_STATIC_TOPIC",
     "ODOM_TOPIC", "CLOCK_TOPIC", "LIDAR_TOPIC", "OCC3D_GT_TOPIC", "GEM_PLAN_TOPIC", "GEM_GAUSSIANS_TOPIC",
     "COMPRESSED_IMAGE_TYPE", "IMAGE_TYPE", "CAMERA_INFO_TYPE", "POINTCLOUD2_TYPE", "ODOMETRY_TYPE",
-    "PATH_TYPE", "TF_TYPE", "CLOCK_TYPE", "GAUSSIAN_WORLD_TYPE", "frame_id", "compressed_image_topic",
+    "PATH_TYPE", "TF_TYPE", "CLOCK_TYPE", "GAUSSIAN_WORLD_TYPE", "frame_id", "optical_frame_id", "compressed_image_topic",
     "raw_image_topic", "camera_info_topic", "occupancy_topic",
 ]

@@ -56,6 +56,7 @@ from gem_ros.conversions import InputRejected, RejectReason
 from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
                             horizon_topic_suffix, is_shipped_config, model_config, output_grid)
 from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
+from gem_ros.tf_tree import StaticTransforms
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
@@ -341,7 +342,9 @@ class GemNode(Node):
                          "pass checkpoint:=<file from gem-train>.", "!" * 72):
                 log.warning(line)
         n = self.cfg.num_cameras
-        self.camera_names = [str(f) for f in self.p.camera_frames]
+        self.camera_names = [str(f) for f in self.p.camera_frames]                   # TF frames (optical)
+        self.camera_labels = [f.removesuffix("_optical_frame") for f in self.camera_names]  # in logs, diagnostics
+        self.static_tf = StaticTransforms()
         self.cam_to_ego = conv.extrinsics_from_list(self.p.camera_extrinsics, n)
         self.extrinsics_source = ["parameter"] * n
         self.infos: list[tuple[np.ndarray, tuple[int, int]] | None] = [None] * n
@@ -435,7 +438,7 @@ class GemNode(Node):
     def _reject(self, exc: InputRejected, camera: int | None = None) -> None:
         """Count and log (throttled) one rejected input. Call with ``self.lock`` held."""
         self.rejected[exc.reason] += 1
-        where = "odometry" if camera is None else self.camera_names[camera]
+        where = "odometry" if camera is None else self.camera_labels[camera]
         if camera is not None:
             self.rejected_by_camera[(camera, exc.reason)] += 1
         self.get_logger().warning(f"rejected input from {where}: {exc} (total {exc.reason.value}: "
@@ -470,15 +473,22 @@ class GemNode(Node):
         self.infos[cam] = info
 
     def _on_tf_static(self, msg) -> None:  # tf2_msgs/TFMessage
+        """Camera extrinsics from /tf_static, chains composed (REP 103: base_frame -> cam_x -> cam_x_optical_frame).
+        A camera frame named without ``_optical_frame`` whose optical child is not published is taken as it is
+        (bags of converter version 1 put the optical pose there)."""
         for tr in msg.transforms:
-            if tr.header.frame_id.lstrip("/") != self.p.base_frame or tr.child_frame_id not in self.camera_names:
-                continue
-            cam = self.camera_names.index(tr.child_frame_id)
             try:
-                self.cam_to_ego[cam] = conv.transform_to_matrix(tr.transform)
-                self.extrinsics_source[cam] = "/tf_static"
+                self.static_tf.add(tr.header.frame_id, tr.child_frame_id, conv.transform_to_matrix(tr.transform))
             except ValueError as exc:
                 self.get_logger().warning(f"/tf_static {tr.child_frame_id}: {exc}", throttle_duration_sec=2.0)
+        for cam, frame in enumerate(self.camera_names):
+            found = self.static_tf.lookup(self.p.base_frame, frame)
+            legacy = frame.removesuffix("_optical_frame")
+            if found is None and legacy != frame and self.static_tf.lookup(legacy, frame) is None:
+                found = self.static_tf.lookup(self.p.base_frame, legacy)
+            if found is not None:
+                self.cam_to_ego[cam] = found
+                self.extrinsics_source[cam] = "/tf_static"
 
     # The input callbacks share one mutually exclusive callback group: they run one at a time, in order, so
     # the frames they keep need no lock between taking them from ``pending`` and adding them to the history.
@@ -808,7 +818,7 @@ class GemNode(Node):
         for cam, last in enumerate(self.last_receipt):
             ref = self.started if last is None else last
             if now - ref > self.p.camera_timeout:
-                out.append(self.camera_names[cam])
+                out.append(self.camera_labels[cam])
         return out
 
     def _publish_diagnostics(self) -> None:
@@ -830,7 +840,7 @@ class GemNode(Node):
                 "encoder_dtype": str(self.runner.encoder_dtype).removeprefix("torch."),
                 "network_runtime": self.runner.runtime,
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
-                "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
+                "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_labels, self.extrinsics_source)),
             }
             values["checkpoint"] = self.p.checkpoint
             values["checkpoint_sha256"] = self.checkpoint_sha256
@@ -854,7 +864,7 @@ class GemNode(Node):
                                              KeyValue(key="expected_hz", value=f"{expected:g}"),
                                              KeyValue(key="window_s", value=f"{window:g}")])]
         recent_by_camera = self.camera_window.update(now, {f"{ci}:{r.value}": c for (ci, r), c in by_camera.items()})
-        for cam, name in enumerate(self.camera_names):
+        for cam, name in enumerate(self.camera_labels):
             cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}   # since start
             cam_recent = [k for k in recent_by_camera if k.startswith(f"{cam}:")]
             is_stale = name in stale

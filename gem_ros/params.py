@@ -56,9 +56,12 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                       "front_left, back, back_left, back_right). CompressedImage or Image per image_transport."),
     "camera_info_topics": ([f"/{c}/camera_info" for c in CAMERA_CHANNELS],
                            "sensor_msgs/CameraInfo topics, same order as camera_topics (K of the source image)."),
-    "camera_frames": (list(CAMERA_CHANNELS),
-                      "TF frame ids of the cameras (optical frames), same order as camera_topics; looked up "
-                      "on /tf_static as base_frame -> camera frame."),
+    "camera_frames": ([f"{c}_optical_frame" for c in CAMERA_CHANNELS],
+                      "TF frame ids of the cameras' optical frames (REP 103: x right, y down, z forward), same "
+                      "order as camera_topics; looked up on /tf_static as base_frame -> camera frame, chains "
+                      "composed (base_frame -> cam_x -> cam_x_optical_frame). A frame whose name ends in "
+                      "_optical_frame but that is not published is taken from its body name (bags of "
+                      "converter version 1)."),
     "camera_extrinsics": (_nominal_extrinsics(),
                           "Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, "
                           "qz, qw) in camera order; replaced per camera by /tf_static when it arrives."),

@@ -85,7 +85,7 @@ def test_frames_and_images_match_the_source(dataset: Path, compressed_bag: Path)
     for ch in CAMERA_CHANNELS:
         ts, img = msgs[compressed_image_topic(ch)][3]
         sd = by_stamp[(ch, ts)]
-        assert img.header.frame_id == ch.lower() and img.format == "jpeg"
+        assert img.header.frame_id == f"{ch.lower()}_optical_frame" and img.format == "jpeg"
         assert bytes(img.data) == (dataset / sd["filename"]).read_bytes()  # unchanged JPEG bytes
         _, info = msgs[camera_info_topic(ch)][3]
         np.testing.assert_allclose(m.camera_info_matrix(info), tables.camera_intrinsic(sd["token"]))
@@ -99,19 +99,34 @@ def test_frames_and_images_match_the_source(dataset: Path, compressed_bag: Path)
 
 
 def test_static_transforms_equal_calibrated_sensor(dataset: Path, compressed_bag: Path) -> None:
+    """REP 103: base_link -> cam_x (body: x forward, y left, z up) -> cam_x_optical_frame; the composed chain is
+    nuScenes' calibrated_sensor pose (its camera coordinates are optical); the lidar hangs off base_link."""
+    from gem_ros.tf_tree import OPTICAL_IN_BODY, StaticTransforms
+
     tables = NuScenesTables(dataset, VERSION)
-    (_, tf_static), = read_bag(compressed_bag)[TF_STATIC_TOPIC]
+    msgs = read_bag(compressed_bag)
+    (_, tf_static), = msgs[TF_STATIC_TOPIC]
     by_child = {t.child_frame_id: t for t in tf_static.transforms}
-    assert set(by_child) == {c.lower() for c in CAMERA_CHANNELS} | {"lidar_top"}
+    cams = {c.lower() for c in CAMERA_CHANNELS}
+    assert set(by_child) == cams | {f"{c}_optical_frame" for c in cams} | {"lidar_top"}
+    tree = StaticTransforms()
+    for t in tf_static.transforms:
+        tree.add(t.header.frame_id, t.child_frame_id, m.transform_to_matrix(t))
     for cs in tables.tables["calibrated_sensor"]:
-        channel = tables.get("sensor", cs["sensor_token"])["channel"]
-        tf = by_child[channel.lower()]
-        assert tf.header.frame_id == "base_link"
-        r = tf.transform.rotation
-        w, x, y, z = np.asarray(cs["rotation"]) / np.linalg.norm(cs["rotation"])
-        np.testing.assert_allclose([r.x, r.y, r.z, r.w], [x, y, z, w], atol=1e-12)  # w,x,y,z -> x,y,z,w
-        t = tf.transform.translation
-        np.testing.assert_allclose([t.x, t.y, t.z], cs["translation"], atol=1e-12)
+        channel = tables.get("sensor", cs["sensor_token"])["channel"].lower()
+        frame = f"{channel}_optical_frame" if channel in cams else channel
+        assert by_child[channel].header.frame_id == "base_link"
+        expected = m.pose_matrix(cs["translation"], np.asarray(cs["rotation"]) / np.linalg.norm(cs["rotation"]))
+        np.testing.assert_allclose(tree.lookup("base_link", frame), expected, atol=1e-9)
+        if channel in cams:
+            assert by_child[frame].header.frame_id == channel
+            body = tree.lookup("base_link", channel)[:3, :3]
+            np.testing.assert_allclose(body @ OPTICAL_IN_BODY, expected[:3, :3], atol=1e-9)
+            # the body frame's x axis is the optical z axis (the viewing direction)
+            np.testing.assert_allclose(body[:, 0], expected[:3, 2], atol=1e-9)
+    for ch in CAMERA_CHANNELS:
+        (_, img), (_, info) = msgs[compressed_image_topic(ch)][0], msgs[camera_info_topic(ch)][0]
+        assert img.header.frame_id == info.header.frame_id == f"{ch.lower()}_optical_frame"
 
 
 def test_odometry_twist_is_the_body_frame_velocity(dataset: Path, compressed_bag: Path) -> None:

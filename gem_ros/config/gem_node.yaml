@@ -19,15 +19,17 @@ gem_node:
       - /cam_back/camera_info
       - /cam_back_left/camera_info
       - /cam_back_right/camera_info
-    # TF frame ids of the cameras (optical frames), same order as camera_topics; looked up on /tf_static
-    # as base_frame -> camera frame.
+    # TF frame ids of the cameras' optical frames (REP 103: x right, y down, z forward), same order as
+    # camera_topics; looked up on /tf_static as base_frame -> camera frame, chains composed (base_frame ->
+    # cam_x -> cam_x_optical_frame). A frame whose name ends in _optical_frame but that is not published
+    # is taken from its body name (bags of converter version 1).
     camera_frames:
-      - cam_front
-      - cam_front_right
-      - cam_front_left
-      - cam_back
-      - cam_back_left
-      - cam_back_right
+      - cam_front_optical_frame
+      - cam_front_right_optical_frame
+      - cam_front_left_optical_frame
+      - cam_back_optical_frame
+      - cam_back_left_optical_frame
+      - cam_back_right_optical_frame
     # Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, qz, qw) in
     # camera order; replaced per camera by /tf_static when it arrives.
     camera_extrinsics: [
