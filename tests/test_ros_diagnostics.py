@@ -1,20 +1,26 @@
 """/diagnostics on the real graph says how things are now: OK while frames flow, STALE when the cameras stop,
 OK again when they resume; WARN after a rejected input and OK once diagnostics_window has passed without one;
-an output-rate status; run-time parameters refuse read-only ones and bad values; Ctrl-C during an inference
-exits 0 without an error."""
+an output-rate status. Also: a REP 103 /tf_static chain gives every camera's extrinsics; run-time parameters
+refuse read-only ones and bad values; Ctrl-C during an inference exits 0 without an error."""
 
 from __future__ import annotations
 
 import signal
 import time
 
+import numpy as np
+import torch
 from diagnostic_msgs.msg import DiagnosticStatus
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 
+from gem_core.geometry import rotmat_to_quat
+from gem_ros.conversions import ns_to_stamp, pose_matrix
 from gem_ros.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
+from gem_ros.params import CAMERA_CHANNELS, PARAMETERS
+from gem_ros.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ
 
 NS = 1_000_000_000
 T0 = 700 * NS
@@ -35,6 +41,33 @@ def level_of(probe: GraphProbe, name: str = PIPELINE) -> int | None:
     return None if st is None else st.level[0]
 
 
+def publish_rep103_tf_static(probe: GraphProbe, stamp_ns: int) -> None:
+    """/tf_static as a converted bag has it (REP 103): base_link -> cam_x (body) -> cam_x_optical_frame, built
+    from the node's nominal (optical) extrinsics, on a latched publisher."""
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from tf2_msgs.msg import TFMessage
+
+    ext = np.array(PARAMETERS["camera_extrinsics"][0]).reshape(-1, 7)
+    transforms = []
+    for c, (x, y, z, qx, qy, qz, qw) in zip(CAMERA_CHANNELS, ext):
+        optical = pose_matrix((x, y, z), (qx, qy, qz, qw))
+        body = torch.from_numpy(optical[:3, :3] @ OPTICAL_IN_BODY.T)
+        bw, bx, by, bz = rotmat_to_quat(body).tolist()
+        for parent, child, t, (w, qx_, qy_, qz_) in (
+                ("base_link", c, (x, y, z), (bw, bx, by, bz)),
+                (c, f"{c}_optical_frame", (0.0, 0.0, 0.0), OPTICAL_IN_BODY_WXYZ)):
+            tr = TransformStamped()
+            tr.header.stamp, tr.header.frame_id, tr.child_frame_id = ns_to_stamp(stamp_ns), parent, child
+            tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z = t
+            r = tr.transform.rotation
+            r.w, r.x, r.y, r.z = float(w), float(qx_), float(qy_), float(qz_)
+            transforms.append(tr)
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    probe.tf_static_pub = probe.node.create_publisher(TFMessage, "/tf_static", latched)
+    probe.tf_static_pub.publish(TFMessage(transforms=transforms))
+
+
 def set_param(probe: GraphProbe, name: str, value: ParameterValue):
     req = SetParameters.Request(parameters=[ParameterMsg(name=name, value=value)])
     return probe.call(SetParameters, "/gem_node/set_parameters", req, timeout=20.0).results[0]
@@ -51,6 +84,7 @@ def test_levels_recover_after_faults_end_and_ctrl_c_is_clean():
         probe.subscribe_diagnostics()
         assert probe.wait_for_inputs_matched(40.0), node.output()
         rig = SyntheticCameras()
+        publish_rep103_tf_static(probe, T0)
         probe.publish_camera_infos(rig, T0)
         time.sleep(0.3)
         stamp = T0
@@ -69,6 +103,8 @@ def test_levels_recover_after_faults_end_and_ctrl_c_is_clean():
         # frames flow until a forecast exists, then for longer than the window: OK (early no_camera_info gone)
         assert feed_until(lambda: probe.count("/gem_node/plan") >= 1, 40.0), node.output()
         assert feed_until(lambda: level_of(probe) == 0, 10.0), (status(probe).message, node.output()[-2000:])
+        values = {kv.key: kv.value for kv in status(probe).values}
+        assert values["extrinsics"] == ",".join(f"{c}:/tf_static" for c in CAMERA_CHANNELS), values
         rate = status(probe, "gem_node: output rate")
         assert rate is not None and float({kv.key: kv.value for kv in rate.values}["expected_hz"]) == 2.0
 
