@@ -66,6 +66,22 @@ def static_miou(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
     return float(np.mean(ious))
 
 
+def feed_keyframes(probe: GraphProbe, inputs: dict, keyframes: list[int]) -> None:
+    """Publish the bag's keyframes as a rig would: odometry around each, then CameraInfo + image per camera."""
+    for cam, c in enumerate(CAMERA_CHANNELS):                        # K before the first image
+        probe.info_pubs[cam].publish(inputs[f"/{c}/camera_info"][0][1])
+    time.sleep(0.3)
+    for stamp in keyframes:
+        for t, raw in inputs["/odom"]:
+            if stamp - NS // 2 < t <= stamp + NS // 4:               # the pose at (and just after) the frame
+                probe.odom_pub.publish(raw)
+        for cam, c in enumerate(CAMERA_CHANNELS):                   # as recorded: CameraInfo beside each image
+            probe.info_pubs[cam].publish(dict(inputs[f"/{c}/camera_info"])[stamp])
+            probe.image_pubs[cam].publish(dict(inputs[f"/{c}/image_raw/compressed"])[stamp])
+            time.sleep(0.01)
+        time.sleep(0.3)
+
+
 @pytest.fixture(scope="module")
 def forecast_run():
     truth = read_ground_truth(BAG)                                   # stamp -> (labels, mask), each in its own frame
@@ -80,19 +96,8 @@ def forecast_run():
         probe.subscribe(PointCloud2, CLOUD)
         probe.subscribe_diagnostics()
         assert probe.wait_for_inputs_matched(45.0), node.output()
-        for cam, c in enumerate(CAMERA_CHANNELS):                    # K before the first image
-            probe.info_pubs[cam].publish(inputs[f"/{c}/camera_info"][0][1])
-        time.sleep(0.3)
+        feed_keyframes(probe, inputs, keyframes[:5])
         odom = inputs["/odom"]
-        for stamp in keyframes[:5]:
-            for t, raw in odom:
-                if stamp - NS // 2 < t <= stamp + NS // 4:           # the pose at (and just after) the frame
-                    probe.odom_pub.publish(raw)
-            for cam, c in enumerate(CAMERA_CHANNELS):               # as recorded: CameraInfo beside each image
-                probe.info_pubs[cam].publish(dict(inputs[f"/{c}/camera_info"])[stamp])
-                probe.image_pubs[cam].publish(dict(inputs[f"/{c}/image_raw/compressed"])[stamp])
-                time.sleep(0.01)
-            time.sleep(0.3)
         ok = probe.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == observation for m in probe.received[CLOUD]),
                             timeout=45.0)
         assert ok, f"no 3 s cloud of the observation {observation / NS:.3f} s\n{node.output()}"
@@ -159,3 +164,30 @@ def test_loaded_checkpoint_in_log_and_diagnostics(forecast_run):
     assert values["checkpoint"] == str(shipped) and values["checkpoint_sha256"] == digest, values
     assert values["model_card"].endswith("Model card: `gem_small_synth.pt`"), values
     assert f"gem_node checkpoint: {shipped} (sha256 {digest[:16]})" in node.output()
+
+
+def test_ctrl_c_during_an_inference_exits_cleanly():
+    """SIGINT while the node is still splatting the later horizons (the first cloud is out): exit 0 and no
+    "[ERROR] inference failed: RCLError ... context is invalid" (what a publish after rclpy's shutdown gave)."""
+    import signal
+
+    keyframes = sorted(read_ground_truth(BAG))
+    inputs = read_inputs(BAG, keyframes[4] + NS // 2)
+    domain = private_domain_id()
+    node = NodeProcess(domain, ("-p", "network_runtime:=eager", "-p", "publish_markers:=false",
+                                "-p", "publish_gaussians:=false"))
+    probe = GraphProbe(domain)
+    try:
+        first = "/gem_node/occupancy/t0500ms"
+        probe.subscribe(PointCloud2, first)
+        probe.subscribe(PointCloud2, CLOUD)
+        assert probe.wait_for_inputs_matched(45.0), node.output()
+        feed_keyframes(probe, inputs, keyframes[:5])
+        assert probe.wait_for(lambda: probe.count(first) > 0, 45.0), node.output()
+        node.proc.send_signal(signal.SIGINT)
+        assert node.wait(timeout=20.0) == 0, node.output()[-3000:]
+        out = node.output()
+        assert "[ERROR]" not in out and "Traceback" not in out, out[-3000:]
+    finally:
+        probe.close()
+        node.stop()
