@@ -1,8 +1,9 @@
-"""The clouds tell TF the truth: gem_node with the shipped model, fed the sample bag's first five keyframes,
-publishes a 3 s forecast whose static voxels match the ground truth of the frame and stamp in its header
-(base_link at the observation) better than any other keyframe's ground truth (the old clouds, drawn in the
-ego frame at observation + 3 s, matched that later keyframe). The query service answers in the same frame,
-and with output_frame odom (changed at run time) the same points arrive moved by the observation's pose."""
+"""The clouds tell TF the truth: gem_node with the shipped model, fed the sample bag's keyframes, publishes 3 s
+forecasts whose static voxels match the ground truth of the frame and stamp in their header (base_link at the
+observation) better than any other keyframe's ground truth (the old clouds, in the ego frame at observation +
+3 s, did not). The query service answers in the same frame, and with output_frame odom (changed at run time)
+the same points arrive moved by the observation's pose. The loaded checkpoint is reported; Ctrl-C during an
+inference is clean."""
 
 from __future__ import annotations
 
@@ -66,69 +67,93 @@ def static_miou(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
     return float(np.mean(ious))
 
 
+def publish_keyframe(probe: GraphProbe, inputs: dict, stamp: int) -> None:
+    """Publish one bag keyframe as a rig would: odometry around it, then CameraInfo + image per camera."""
+    for t, raw in inputs["/odom"]:
+        if stamp - NS // 2 < t <= stamp + NS // 4:                   # the pose at (and just after) the frame
+            probe.odom_pub.publish(raw)
+    for cam, c in enumerate(CAMERA_CHANNELS):                       # as recorded: CameraInfo beside each image
+        probe.info_pubs[cam].publish(dict(inputs[f"/{c}/camera_info"])[stamp])
+        probe.image_pubs[cam].publish(dict(inputs[f"/{c}/image_raw/compressed"])[stamp])
+        time.sleep(0.03)  # six large best-effort images back to back can overrun Fast DDS's shared memory
+
+
 def feed_keyframes(probe: GraphProbe, inputs: dict, keyframes: list[int]) -> None:
-    """Publish the bag's keyframes as a rig would: odometry around each, then CameraInfo + image per camera."""
-    for cam, c in enumerate(CAMERA_CHANNELS):                        # K before the first image
-        probe.info_pubs[cam].publish(inputs[f"/{c}/camera_info"][0][1])
-    time.sleep(0.3)
+    """Publish the bag's keyframes 0.3 s apart (wall clock), CameraInfo first."""
+    for _ in range(3):  # K before the first image, a few times: best effort, and discovery may still be settling
+        for cam, c in enumerate(CAMERA_CHANNELS):
+            probe.info_pubs[cam].publish(inputs[f"/{c}/camera_info"][0][1])
+        time.sleep(0.2)
     for stamp in keyframes:
-        for t, raw in inputs["/odom"]:
-            if stamp - NS // 2 < t <= stamp + NS // 4:               # the pose at (and just after) the frame
-                probe.odom_pub.publish(raw)
-        for cam, c in enumerate(CAMERA_CHANNELS):                   # as recorded: CameraInfo beside each image
-            probe.info_pubs[cam].publish(dict(inputs[f"/{c}/camera_info"])[stamp])
-            probe.image_pubs[cam].publish(dict(inputs[f"/{c}/image_raw/compressed"])[stamp])
-            time.sleep(0.01)
+        publish_keyframe(probe, inputs, stamp)
         time.sleep(0.3)
+
+
+def has_cloud(probe: GraphProbe, stamp: int) -> bool:
+    return any(stamp_to_ns(m.header.stamp) == stamp for m in probe.received[CLOUD])
 
 
 @pytest.fixture(scope="module")
 def forecast_run():
+    """The node forecasts five observations (keyframes 4..8, each with its 2 s history); returns their 3 s clouds."""
     truth = read_ground_truth(BAG)                                   # stamp -> (labels, mask), each in its own frame
     keyframes = sorted(truth)
-    observation = keyframes[4]                                       # 2 s of history: keyframes 0..4
-    inputs = read_inputs(BAG, observation + NS // 2)
+    observations = keyframes[4:9]
+    inputs = read_inputs(BAG, observations[-1] + NS // 2)
     domain = private_domain_id()
+    # float32 encoder: the same numbers on CPUs with and without AMX (measured margins are small, see below)
     node = NodeProcess(domain, ("-p", "horizons:=[3.0]", "-p", "network_runtime:=eager", "-p", "num_threads:=2",
-                                "-p", "publish_markers:=false", "-p", "publish_gaussians:=false"))
+                                "-p", "encoder_precision:=float32", "-p", "publish_markers:=false",
+                                "-p", "publish_gaussians:=false"))
     probe = GraphProbe(domain)
     try:
         probe.subscribe(PointCloud2, CLOUD)
         probe.subscribe_diagnostics()
         assert probe.wait_for_inputs_matched(45.0), node.output()
-        feed_keyframes(probe, inputs, keyframes[:5])
-        odom = inputs["/odom"]
-        ok = probe.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == observation for m in probe.received[CLOUD]),
-                            timeout=45.0)
-        assert ok, f"no 3 s cloud of the observation {observation / NS:.3f} s\n{node.output()}"
-        cloud = next(m for m in probe.received[CLOUD] if stamp_to_ns(m.header.stamp) == observation)
-        pose = {t: raw for t, raw in odom}[observation]
-        yield node, probe, cloud, truth, observation, pose
+        feed_keyframes(probe, inputs, keyframes[:4])
+        for stamp in observations:      # the next keyframe only once this one's forecast is out (no busy drops)
+            publish_keyframe(probe, inputs, stamp)
+            assert probe.wait_for(lambda: has_cloud(probe, stamp), 30.0), \
+                f"no 3 s cloud of the observation {stamp / NS:.3f} s\n{node.output()}"
+        clouds = {stamp_to_ns(m.header.stamp): m for m in probe.received[CLOUD]}
+        pose = {t: raw for t, raw in inputs["/odom"]}[observations[-1]]
+        yield node, probe, {s: clouds[s] for s in observations}, truth, pose
     finally:
         probe.close()
         node.stop()
 
 
 def test_forecast_cloud_matches_the_ground_truth_of_its_header(forecast_run):
-    node, probe, cloud, truth, observation, _ = forecast_run
-    assert cloud.header.frame_id == "base_link"
-    pts = read_occupancy_cloud(cloud)
-    pred = points_to_labels(pts["xyz"], pts["label"], OCC3D_GRID)
-    scores = {stamp: static_miou(pred, labels, mask) for stamp, (labels, mask) in truth.items()}
-    best = max(scores, key=scores.get)
-    table = ", ".join(f"{(s - observation) / NS:+.1f}s={v:.3f}" for s, v in sorted(scores.items()))
-    print("static mIoU of the 3 s cloud against each keyframe (time relative to the header stamp):", table)
-    assert best == observation, f"static mIoU per keyframe (relative to the header stamp): {table}"
-    # The sample scene repeats along its straight road, so the frame ego-travel later also shares a lot; the
-    # static voxels over the whole grid (visible or not) tell the two apart: measured 0.316 (header) vs 0.301
-    # (+3 s) for these clouds, 0.281 vs 0.321 for the old clouds drawn in the ego frame at observation + 3 s.
-    later = observation + 3 * NS
-    occupied = {s: static_iou(pred, truth[s][0]) for s in (observation, later)}
-    assert occupied[observation] > occupied[later], (occupied, table)
+    """Each 3 s cloud scored against the ground truth k keyframes from its header stamp (k = -4 ... +6, every
+    offset all five observations have), averaged over the five: offset 0 must be the best. One observation
+    alone is too noisy on this scene, whose straight road repeats every few metres, for a model this small.
+    Measured (2026-12-16): 0.231 at offset 0, 0.227 at -0.5 s, 0.147 at +3 s; the clouds of the previous node
+    (ego frame at observation + 3 s) peaked at -2.0 s (0.230) and scored 0.210 at offset 0."""
+    node, probe, clouds, truth, _ = forecast_run
+    offsets = range(-4, 7)                                          # keyframes (0.5 s) from the header stamp
+    masked = {k: [] for k in offsets}
+    occupied = {k: [] for k in offsets}
+    for stamp, cloud in clouds.items():
+        assert cloud.header.frame_id == "base_link"
+        pts = read_occupancy_cloud(cloud)
+        pred = points_to_labels(pts["xyz"], pts["label"], OCC3D_GRID)
+        for k in offsets:
+            labels, mask = truth[stamp + k * NS // 2]
+            masked[k].append(static_miou(pred, labels, mask))
+            occupied[k].append(static_iou(pred, labels))
+    score = {k: float(np.mean(v)) for k, v in masked.items()}
+    table = ", ".join(f"{k * 0.5:+.1f}s={v:.3f}" for k, v in score.items())
+    print("static mIoU (camera-visible) of the 3 s clouds against the keyframe k from their header:", table)
+    assert max(score, key=score.get) == 0, f"static mIoU per offset from the header stamp: {table}"
+    # over the whole grid (visible or not) the frame ego-travel later, where the old clouds' points were, loses too
+    whole = {k: float(np.mean(v)) for k, v in occupied.items()}
+    assert whole[0] > whole[6], whole
 
 
 def test_query_and_odom_output_frame(forecast_run):
-    node, probe, cloud, truth, observation, pose_raw = forecast_run
+    node, probe, clouds, truth, pose_raw = forecast_run
+    observation = max(clouds)
+    cloud = clouds[observation]
     from nav_msgs.msg import Odometry
     from rclpy.serialization import deserialize_message
 
