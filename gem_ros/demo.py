@@ -16,10 +16,11 @@ Steps (every ROS piece is a real process on a private, localhost-only graph):
    node lose camera frames (and so keyframes) on a loaded 2-core machine.
 4. After the bag, ``~/query_occupancy`` is called at t = 0.8, 1.37 and 2.6 s on the node's latest world.
 5. ``<out>/`` receives the pictures and the numbers (see :data:`OUTPUT_FILES`): forecast vs ground truth
-   per horizon (ground truth = the ``/occ3d/ground_truth`` stamped observation + t, in the ego frame at
-   that time: each cloud, published in base_link at the observation, is moved there through the recorded
-   odometry (:func:`in_forecast_frames`); scored in the camera-visible voxels), the Gaussian primitives with velocity arrows, the plan over the forecast,
-   the service answers, ``summary.md`` and ``metrics.json``.
+   per horizon (ground truth = the ``/occ3d/ground_truth`` stamped observation + t, in the ego frame at that
+   time: each cloud, published in base_link at the observation, is moved there through the recorded odometry,
+   :func:`in_forecast_frames`; scored in the camera-visible voxels that the published grid covers), the
+   Gaussian primitives with velocity arrows, the plan over the forecast, the service answers, ``summary.md``
+   and ``metrics.json``.
 
 The picture and scoring functions (the first half of this module) need no ROS graph and are tested in
 ``tests/test_demo.py``. Exit status: 0 = done; 1 = the demo failed (the message says why: the node died,
@@ -123,6 +124,8 @@ class Forecast:
     clouds: dict[float, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # t -> (xyz [P,3], labels [P])
     plan: np.ndarray | None = None           # [K + 1, 3] (x, y, yaw), t = 0, dt, ..., horizon
     gaussians: dict[str, np.ndarray] | None = None  # bags.messages.parse_gaussian_world arrays
+    # t -> [X, Y, Z] bool: voxels (of the grid the cloud is given in) that the published grid covers; none = all
+    coverage: dict[float, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -139,8 +142,8 @@ class HorizonScore:
 
 def score_forecasts(forecasts: Sequence[Forecast], truth: dict[int, tuple[np.ndarray, np.ndarray]],
                     horizons: Sequence[float] = HORIZONS, grid: GridConfig = OCC3D_GRID) -> list[HorizonScore]:
-    """Dataset-style IoU / mIoU per horizon (confusion matrices summed over every forecast, camera mask on),
-    and the copy-last baseline (the ground truth at the observation, copied to the future) on the same pairs.
+    """Dataset-style IoU / mIoU per horizon (confusion matrices summed over every forecast, camera mask on, and
+    where a forecast gives one, only the voxels its published grid covers), and the copy-last baseline (the ground truth at the observation, copied to the future) on the same pairs.
 
     Args:
         forecasts: the decoded forecasts.
@@ -158,6 +161,8 @@ def score_forecasts(forecasts: Sequence[Forecast], truth: dict[int, tuple[np.nda
                 continue
             gt, mask = truth[gt_ns]
             xyz, labels = fc.clouds[h]
+            if h in fc.coverage:  # only where the published grid reaches (copy-last scored on the same voxels)
+                mask = mask & fc.coverage[h]
             g, m = torch.from_numpy(gt), torch.from_numpy(mask)
             model.update(torch.from_numpy(points_to_labels(xyz, labels, grid)), g, m, step=i)
             if now is not None:
@@ -592,17 +597,27 @@ def decode_forecasts(rec: Recorder) -> list[Forecast]:
 
 
 def in_forecast_frames(forecasts: Sequence[Forecast], odom: list[tuple[int, np.ndarray]],
-                       tolerance_ns: int = 60_000_000) -> list[Forecast]:
+                       grid: GridConfig = OCC3D_GRID, tolerance_ns: int = 60_000_000) -> list[Forecast]:
     """The forecasts with each cloud moved from the frame its header names (base_link at the observation) into
     the ego frame at observation + t, where Occ3D's forecasting ground truth lives, through the odometry poses
     at both stamps (scoring converts, the messages don't). A cloud without both poses is left out.
 
+    Each voxel is moved as 2 x 2 x 2 sub-voxel points (a rotated grid otherwise leaves holes), and
+    ``coverage[t]`` marks the voxels of the ground truth's grid whose centre lies inside the published grid
+    box (the region the cloud speaks for: the rest of the future grid was never splatted).
+
     Args:
-        forecasts: decoded forecasts (clouds in base_link at the observation).
+        forecasts: decoded forecasts (clouds in base_link at the observation, splatted in ``grid``).
         odom: [(stamp ns, [4, 4] base -> odom)], sorted (:func:`decode_odometry`).
     """
     stamps = [s for s, _ in odom]
     poses = dict(odom)
+    quarter = grid.voxel_size / 4
+    sub = np.array([[dx, dy, dz] for dx in (-quarter, quarter) for dy in (-quarter, quarter)
+                    for dz in (-quarter, quarter)])                                     # [8, 3] m
+    centres = voxel_centres_np(grid)                                                    # [X, Y, Z, 3]
+    lo, hi = np.array([grid.x_range[0], grid.y_range[0], grid.z_range[0]]), \
+        np.array([grid.x_range[1], grid.y_range[1], grid.z_range[1]])
     out = []
     for fc in forecasts:
         now = match_stamp(stamps, fc.observation_ns, tolerance_ns)
@@ -612,9 +627,20 @@ def in_forecast_frames(forecasts: Sequence[Forecast], odom: list[tuple[int, np.n
             if now is None or later is None:
                 continue
             tf = np.linalg.inv(poses[later]) @ poses[now]              # ego at observation -> ego at obs + t
-            moved.clouds[h] = ((np.asarray(xyz, np.float64) @ tf[:3, :3].T + tf[:3, 3]).astype(np.float32), labels)
+            pts = (np.asarray(xyz, np.float64)[:, None, :] + sub).reshape(-1, 3)
+            moved.clouds[h] = ((pts @ tf[:3, :3].T + tf[:3, 3]).astype(np.float32), np.repeat(labels, len(sub)))
+            back = np.linalg.inv(tf)
+            seen_from_obs = centres @ back[:3, :3].T + back[:3, 3]
+            moved.coverage[h] = np.all((seen_from_obs >= lo) & (seen_from_obs < hi), axis=-1)
         out.append(moved)
     return out
+
+
+def voxel_centres_np(grid: GridConfig) -> np.ndarray:
+    """[X, Y, Z, 3] float64 voxel centres of ``grid``, metres."""
+    axes = [lo + (np.arange(n) + 0.5) * grid.voxel_size
+            for (lo, _), n in zip((grid.x_range, grid.y_range, grid.z_range), grid.shape)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
 
 
 def decode_odometry(rec: Recorder) -> list[tuple[int, np.ndarray]]:
@@ -826,9 +852,12 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
         if gt_ns is None or h not in pick.clouds:
             continue
         gt, mask = truth[gt_ns]
-        if h not in in_gt_frame[pick.observation_ns].clouds:
+        scored_fc = in_gt_frame[pick.observation_ns]
+        if h not in scored_fc.clouds:
             continue
-        pred = points_to_labels(*in_gt_frame[pick.observation_ns].clouds[h])
+        pred = points_to_labels(*scored_fc.clouds[h])
+        if h in scored_fc.coverage:
+            mask = mask & scored_fc.coverage[h]
         img, _, _ = forecast_picture(pred, gt, mask, h, title=f"(observation at {obs_s:.1f} s of the bag)")
         save_png(out / f"forecast_t{int(round(h * 1000)):04d}ms.png", img)
     if pick.gaussians is not None:

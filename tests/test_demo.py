@@ -203,16 +203,28 @@ def test_gaussians_picture_keeps_dynamic_primitives_first():
 
 
 def test_in_forecast_frames_moves_clouds_by_the_ego_motion():
-    # the ego drives 5 m/s along x and turns 90° by t = 1 s: a point 10 m ahead of the observed ego is, in the
-    # ego frame at t = 1 s (at x = 5, y = 0 in odom, heading +y), at x = 0, y = -5 (behind is -x, right is -y)
+    # the ego drives 5 m/s along x and turns 90° by t = 1 s: a point 6 m ahead of the observed ego is, in the
+    # ego frame at t = 1 s (at x = 5, y = 0 in odom, heading +y), at x = 0, y = -1 (behind is -x, right is -y)
     def pose(x: float, y: float, yaw: float) -> np.ndarray:
         m = np.eye(4)
         m[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
         m[:2, 3] = x, y
         return m
     odom = [(0, pose(0, 0, 0)), (NS // 2, pose(2.5, 0, 0.3)), (NS, pose(5, 0, math.pi / 2))]
-    fc = demo.Forecast(0, clouds={1.0: (np.array([[10.0, 0.0, 1.0]], np.float32), np.array([CAR])),
+    fc = demo.Forecast(0, clouds={1.0: (np.array([[6.0, 0.0, 0.2]], np.float32), np.array([CAR])),
                                   2.0: (np.array([[1.0, 0.0, 0.0]], np.float32), np.array([CAR]))})
-    (moved,) = demo.in_forecast_frames([fc], odom)
-    np.testing.assert_allclose(moved.clouds[1.0][0], [[0.0, -5.0, 1.0]], atol=1e-5)
+    (moved,) = demo.in_forecast_frames([fc], odom, grid=GRID)
+    xyz, labels = moved.clouds[1.0]
+    assert xyz.shape == (8, 3) and (labels == CAR).all()                  # 2 x 2 x 2 sub-voxel points
+    np.testing.assert_allclose(xyz.mean(0), [0.0, -1.0, 0.2], atol=1e-5)
+    np.testing.assert_allclose(np.ptp(xyz, axis=0), [0.2, 0.2, 0.2], atol=1e-5)
     assert 2.0 not in moved.clouds  # no odometry at t = 2 s: left out, not scored in the wrong frame
+    # coverage: the future grid's voxels whose centre lies in the observation's grid box (16 m square). A future
+    # point (fx, fy) is at observation (5 - fy, fx): the future ego's own voxel (observation (4.9, 0.1)) and one
+    # 7 m behind it (observation (4.9, -7.1)) are covered, one 7 m to its right (observation (12.1, 0.1)) is not
+    cov = moved.coverage[1.0]
+    assert cov.shape == GRID.shape
+    ij = lambda x, y: (int((x - GRID.x_range[0]) // 0.4), int((y - GRID.y_range[0]) // 0.4))  # noqa: E731
+    assert cov[(*ij(0.1, 0.1), 1)]
+    assert cov[(*ij(-7.1, 0.1), 1)]
+    assert not cov[(*ij(0.1, -7.1), 1)]
