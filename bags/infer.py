@@ -6,7 +6,8 @@ camera messages (header stamps) through the live node's input path (:class:`Keyf
 parameters, keyframes every ``frame_dt``, a time jump back resets the history), so frames are grouped and
 history frames picked exactly as ``gem_node`` does. On every keyframe once the history is full it runs GEM
 and writes, stamped at the observation (the newest camera stamp of the frame), frame base_link:
-  * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels);
+  * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels at
+    observation + t, in base_link *at the observation*, as gem_node's clouds);
   * ``/gem/plan``: nav_msgs/Path of the planned waypoints (pose k stamped at observation + k·dt);
   * ``/gem/gaussians``: gem_msgs/GaussianWorld.
 When the bag holds ``/occ3d/ground_truth`` the forecasts at 0.5 ... 3 s are scored against the GT of
@@ -45,10 +46,12 @@ from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
+from gem_core.gaussians import GaussianWorld, SlicedGaussians
+from gem_core.heads import plan_pose_at
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_ros.errors import InputRejected, RejectReason
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
-from gem_ros.tf_tree import StaticTransforms
+from gem_ros.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
 GT_MATCH_NS = 100_000_000
@@ -333,6 +336,26 @@ def future_ground_truth(ctx: BagContext, now: int, dt: float) -> list[tuple[np.n
     return out
 
 
+def observation_frame_slices(world: Any, cfg: ModelConfig) -> bool:
+    """Whether ``world`` can be sliced straight into the ego frame at the observation (decoupled velocities)."""
+    return isinstance(world, GaussianWorld) and cfg.velocity_mode == "decoupled"
+
+
+def slice_for_output(world: Any, cfg: ModelConfig, horizons: Sequence[float], eval_times: Sequence[float],
+                     device: str) -> SlicedGaussians:
+    """One SlicedGaussians for one splat call: first the written horizons in the ego frame at the observation
+    (what the clouds' header, base_link at the observation stamp, says; ``slice_at(t, frame_time=0.0)``, or in
+    the ego frame at t when the world has no ego-induced velocity, moved afterwards by the plan), then the
+    scored times in the ego frame at each time (where Occ3D's ground truth lives)."""
+    written = torch.tensor([list(horizons)], dtype=torch.float32, device=device)
+    scored = torch.tensor([list(eval_times)], dtype=torch.float32, device=device)
+    out = world.slice_at(written, frame_time=0.0) if observation_frame_slices(world, cfg) else world.slice_at(written)
+    ego = world.slice_at(scored)
+    return SlicedGaussians(means=torch.cat([out.means, ego.means], dim=1), covariances=out.covariances,
+                           opacity=torch.cat([out.opacity, ego.opacity], dim=1), class_probs=out.class_probs,
+                           times=torch.cat([out.times, ego.times], dim=1))
+
+
 def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelConfig, opts: InferOptions,
                   overwrite: bool = False) -> tuple[Path, int, dict[str, Any] | None]:
     """Run GEM over ``bag``, write ``out_dir/<bag name>_gem``; returns (path, inferences, eval report dict)."""
@@ -351,7 +374,6 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
         feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near)
         conns = [c for c in reader.connections if c.topic in cams]
         eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
-        times = list(opts.horizons) + eval_times
         with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
             writer.set_custom_data("gem.source_bag", str(bag))
             total = sum(c.msgcount for c in conns)
@@ -365,7 +387,7 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
                 inp = history_input(frames, ctx, cfg).to(opts.device)
                 with torch.no_grad():
                     out = model(inp)
-                    sliced = out.world.slice_at(torch.tensor([times], dtype=torch.float32, device=opts.device))
+                    sliced = slice_for_output(out.world, cfg, opts.horizons, eval_times, opts.device)
                     sparse = splat_sparse(sliced, grid, min_probability=opts.min_probability)
                 t_idx = sparse.indices[:, 1].cpu().numpy()
                 centres = sparse.centres.cpu().numpy()
@@ -373,7 +395,11 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
                 prob = sparse.probability.cpu().numpy()
                 for h, horizon in enumerate(opts.horizons):
                     sel = t_idx == h
-                    pts = m.occupancy_points(centres[sel], labels[sel], probability=prob[sel])
+                    xyz = centres[sel]
+                    if not observation_frame_slices(out.world, cfg):  # ego at t -> ego at the observation
+                        pose = plan_pose_at(out.waypoints, float(horizon), dt=cfg.frame_dt)[0].tolist()
+                        xyz = transform_points(planar_pose_matrix(*pose), xyz)
+                    pts = m.occupancy_points(xyz, labels[sel], probability=prob[sel])
                     writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
                 waypoints = out.waypoints[0].detach().cpu().numpy()
                 dt_ns = int(round(cfg.frame_dt * 1e9))

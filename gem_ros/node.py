@@ -53,11 +53,11 @@ from gem_core.heads import plan_pose_at
 from gem_core.splat import splat_sparse
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
+from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
 from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
                             horizon_topic_suffix, is_shipped_config, model_config, output_grid)
-from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
-from gem_ros.tf_tree import StaticTransforms
 from gem_ros.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
+from gem_ros.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
 
@@ -124,19 +124,6 @@ class Forecast:
     observation_ns: int
     horizon: float
     observation_pose: np.ndarray | None = None
-
-
-def _transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Points [P, 3] m moved by a [4, 4] rigid transform -> [P, 3] float32."""
-    pts = np.asarray(points, dtype=np.float64)
-    return (pts @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
-
-
-def _planar_transform(pose: tuple[float, float, float]) -> np.ndarray:
-    """[4, 4] transform of a planar pose (x, y, yaw): points in that pose's frame -> the reference frame."""
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
 class ForecastRunner:
@@ -293,12 +280,12 @@ class ForecastRunner:
         bounds = np.searchsorted(t_index, np.arange(len(times_s) + 1))
         out = [(centres[a:b], labels[a:b], prob[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
         if not direct:
-            out = [(_transform_points(_planar_transform(self.plan_pose(forecast, t)), c), lab, p)
+            out = [(transform_points(planar_pose_matrix(*self.plan_pose(forecast, t)), c), lab, p)
                    for t, (c, lab, p) in zip(times_s, out)]
         if in_odom:
             if forecast.observation_pose is None:
                 raise ValueError("output in the odom frame needs the odometry pose of the observation")
-            out = [(_transform_points(forecast.observation_pose, c), lab, p) for c, lab, p in out]
+            out = [(transform_points(forecast.observation_pose, c), lab, p) for c, lab, p in out]
         return out
 
     @torch.inference_mode()

@@ -2,10 +2,13 @@
 
 REP 103 puts a camera's image in its *optical* frame (x right, y down, z forward) under a body frame (x
 forward, y left, z up), so the transform a consumer needs (base_link -> optical frame) is a chain of two
-/tf_static entries. ROS-free (numpy only): gem_node and gem-bag-infer both use it.
+/tf_static entries. Also the planar-pose and point-transform helpers that put forecast clouds into the frame
+their header names. ROS-free (numpy only): gem_node and gem-bag-infer both use it.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -20,6 +23,18 @@ OPTICAL_IN_BODY = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
 def optical_frame(body_frame: str) -> str:
     """``"cam_front"`` -> ``"cam_front_optical_frame"`` (the REP 103 name)."""
     return f"{body_frame}_optical_frame"
+
+
+def planar_pose_matrix(x: float, y: float, yaw: float) -> np.ndarray:
+    """[4, 4] transform of a planar pose (metres, radians): points in that pose's frame -> the reference frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+
+
+def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points [P, 3] m moved by a [4, 4] rigid transform -> [P, 3] float32."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return (pts @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
 
 
 class StaticTransforms:
@@ -56,4 +71,5 @@ class StaticTransforms:
         return out if frame == target else None
 
 
-__all__ = ["OPTICAL_IN_BODY_WXYZ", "OPTICAL_IN_BODY", "optical_frame", "StaticTransforms"]
+__all__ = ["OPTICAL_IN_BODY_WXYZ", "OPTICAL_IN_BODY", "optical_frame", "planar_pose_matrix", "transform_points",
+           "StaticTransforms"]

@@ -169,3 +169,24 @@ def test_bag_infer_writes_forecasts_and_scores(bag: Path, tmp_path: Path, capsys
 def test_bag_infer_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert infer_main([str(tmp_path / "missing"), "--out", str(tmp_path)]) == 1
     assert "not a rosbag2 folder" in capsys.readouterr().err
+
+
+def test_written_clouds_are_sliced_in_the_observation_frame() -> None:
+    """gem-bag-infer's clouds carry base_link at the observation: a parked primitive stays where it was observed
+    in the written horizons, while the scored times are in the ego frame at each time (as the ground truth)."""
+    import torch
+
+    from bags.infer import slice_for_output
+    from gem_core.config import SMALL
+    from gem_core.gaussians import GaussianWorld
+
+    one = lambda *v: torch.tensor(v, dtype=torch.float32)[None, None]  # noqa: E731
+    parked = GaussianWorld(means=one(5.0, 2.0, 0.5), t_anchor=one(1.0)[..., 0], vel_ego=one(-5.0, 0.0, 0.0),
+                           vel_dyn=one(0.0, 0.0, 0.0), alpha=one(0.0)[..., 0], scales=one(1.0, 1.0, 1.0),
+                           quats=one(1.0, 0.0, 0.0, 0.0), sigma_t=one(1.0)[..., 0], opacity=one(0.5)[..., 0],
+                           logits=torch.zeros(1, 1, 18))
+    sliced = slice_for_output(parked, SMALL, [1.0, 3.0], [0.5, 3.0], "cpu")
+    assert sliced.times.tolist() == [[1.0, 3.0, 0.5, 3.0]]
+    means = sliced.means[0, :, 0]
+    assert means[:2].tolist() == [[10.0, 2.0, 0.5]] * 2                    # observation frame: it stays put
+    assert means[2:].tolist() == [[7.5, 2.0, 0.5], [-5.0, 2.0, 0.5]]        # ego frame at 0.5 s and 3 s

@@ -97,3 +97,20 @@ def test_process_exits_non_zero_on_mismatching_checkpoint(tmp_path):
     res = _run_node("-p", f"checkpoint:={path}", "-p", "model_num_gaussians:=128", "-p", "model_image_size:=[64, 112]")
     assert res.returncode == 2, res.stderr
     assert str(path) in res.stderr and "num_gaussians" in res.stderr
+
+
+def test_runtime_changes_are_validated_and_read_only_ones_refused():
+    from gem_ros.params import RUNTIME_PARAMETERS, apply_runtime_changes
+
+    params = validate(_defaults())
+    changed = apply_runtime_changes(params, {"min_probability": 0.3, "lazy_publishing": False, "output_frame": "odom"})
+    assert (changed.min_probability, changed.lazy_publishing, changed.output_frame) == (0.3, False, "odom")
+    assert changed.preset == params.preset and changed.checkpoint == params.checkpoint
+    with pytest.raises(ParameterError, match="'preset' is read-only"):
+        apply_runtime_changes(params, {"preset": "PAPER"})
+    with pytest.raises(ParameterError, match="splat_min_alpha"):
+        apply_runtime_changes(params, {"splat_min_alpha": 0.7})
+    with pytest.raises(ParameterError, match="output_frame"):
+        apply_runtime_changes(params, {"output_frame": "map"})
+    assert set(RUNTIME_PARAMETERS) == {"min_probability", "splat_min_alpha", "max_markers", "publish_markers",
+                                       "lazy_publishing", "output_frame"}
