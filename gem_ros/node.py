@@ -8,7 +8,9 @@ plan -> Path; world -> gem_msgs/GaussianWorld + MarkerArray. ``~/query_occupancy
 at any t in the horizon without re-running the encoder.
 
 Time: forecast t is seconds after the newest synchronised camera stamp (the observation); outputs carry
-header.stamp = the observation and frame_id = ``base_frame``.
+header.stamp = the observation, and every output is expressed in the frame its header names at that stamp:
+the clouds in ``output_frame`` (``base_frame`` at the observation, or ``odom_frame``), the plan and markers
+in ``base_frame`` (docs/interfaces.md "gem_node's outputs").
 
 Run: ``ros2 run gem_ros gem_node --ros-args --params-file gem_ros/config/gem_node.yaml`` or
 ``gem_node`` / ``python -m gem_ros.node`` with the same arguments.
@@ -25,9 +27,9 @@ import sys
 import threading
 import time
 from collections import Counter
-from pathlib import Path as FilePath
 from concurrent.futures import Future
 from dataclasses import dataclass
+from pathlib import Path as FilePath  # nav_msgs' Path is the message
 from typing import Any, Callable
 
 import numpy as np
