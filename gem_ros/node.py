@@ -334,6 +334,7 @@ class GemNode(Node):
         self.camera_names = [str(f) for f in self.p.camera_frames]                   # TF frames (optical)
         self.camera_labels = [f.removesuffix("_optical_frame") for f in self.camera_names]  # in logs, diagnostics
         self.static_tf = StaticTransforms()
+        self._warned_extrinsics = False
         self.cam_to_ego = conv.extrinsics_from_list(self.p.camera_extrinsics, n)
         self.extrinsics_source = ["parameter"] * n
         self.infos: list[tuple[np.ndarray, tuple[int, int]] | None] = [None] * n
@@ -682,6 +683,13 @@ class GemNode(Node):
 
     def _infer_and_publish(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray,
                            infos: list, ready_wall: float) -> None:
+        fallback = [c for c, src in zip(self.camera_labels, self.extrinsics_source) if src == "parameter"]
+        if fallback and not self._warned_extrinsics:  # once: a /tf_static that never arrived is no silent fallback
+            self._warned_extrinsics = True
+            self.get_logger().warning(
+                f"no /tf_static transform {self.p.base_frame} -> camera frame for {', '.join(fallback)} (looked for "
+                f"{', '.join(self.camera_names[self.camera_labels.index(c)] for c in fallback)}): using parameter "
+                f"camera_extrinsics (a bag played without transient-local /tf_static, or no tf2_msgs?)")
         raw = self.p.image_transport == "raw"
         stages: dict[str, float] = {}
         t0 = time.monotonic()

@@ -112,3 +112,28 @@ def test_odometry_nan_is_rejected():
     with pytest.raises(InputRejected) as err:
         conv.odometry_to_pose(msg)
     assert err.value.reason is RejectReason.ODOM_NON_FINITE
+
+
+def test_markers_show_each_gaussian_at_the_observation_with_its_own_motion():
+    """~/gaussian_markers are stamped base_link at the observation: a parked box anchored at μ_t = 1 s (μ_s in the
+    ego frame of that time) is drawn where it was at t = 0, with no arrow (the ego-induced velocity only moves
+    the static world between ego frames); a car's arrow is α·v_dyn."""
+    import torch
+    from std_msgs.msg import Header
+
+    from gem_core.gaussians import GaussianWorld
+    from gem_ros.conversions import gaussian_markers
+
+    t = lambda *rows: torch.tensor(rows, dtype=torch.float32)[None]  # noqa: E731
+    world = GaussianWorld(means=t([5.0, 2.0, 0.5], [4.0, 0.0, 0.0]), t_anchor=t(1.0, 0.5),
+                          vel_ego=t([-5.0, 0.0, 0.0], [-5.0, 0.0, 0.0]), vel_dyn=t([0.0, 0.0, 0.0], [8.0, 1.0, 0.0]),
+                          alpha=t(0.0, 0.75), scales=t([1.0, 1.0, 1.0], [1.0, 1.0, 1.0]),
+                          quats=t([1.0, 0, 0, 0], [1.0, 0, 0, 0]), sigma_t=t(1.0, 1.0), opacity=t(0.9, 0.8),
+                          logits=torch.zeros(1, 2, 18))
+    markers = gaussian_markers(Header(frame_id="base_link"), world, max_markers=2).markers
+    spheres = [m for m in markers if m.type == m.SPHERE]
+    arrows = [m for m in markers if m.type == m.ARROW and m.action == m.ADD]  # (DELETEALL has type 0 too)
+    assert [(m.pose.position.x, m.pose.position.y) for m in spheres] == [(10.0, 2.0), (3.5, -0.375)]
+    assert len(arrows) == 1
+    tip, tail = arrows[0].points[1], arrows[0].points[0]
+    assert (tip.x - tail.x, tip.y - tail.y) == (6.0, 0.75)
