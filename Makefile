@@ -60,7 +60,7 @@ kernels: $(STAMPS)/kernels
 
 # The sample bag (one synthetic scene, regenerated deterministically; not committed).
 SAMPLE_BAG := bags/sample/synth_sample
-$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels bags/make_sample.py
+$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/kernels bags/make_sample.py bags/convert_nuscenes.py bags/bag_writer.py
 	$(PY) -m bags.make_sample --out $(SAMPLE_BAG)
 
 sample: $(SAMPLE_BAG)/metadata.yaml
