@@ -129,7 +129,7 @@ class SyntheticCameras:
     def image_msg(self, cam: int, stamp_ns: int, data: bytes | None = None, fmt: str = "jpeg") -> CompressedImage:
         msg = CompressedImage(format=fmt)
         msg.header.stamp = ns_to_stamp(stamp_ns)
-        msg.header.frame_id = CAMERA_CHANNELS[cam]
+        msg.header.frame_id = f"{CAMERA_CHANNELS[cam]}_optical_frame"  # REP 103
         msg.data = self.jpeg(cam, stamp_ns) if data is None else data
         return msg
 
@@ -137,7 +137,7 @@ class SyntheticCameras:
         c = self.cameras[cam]
         msg = CameraInfo(width=c.width, height=c.height, distortion_model="plumb_bob")
         msg.header.stamp = ns_to_stamp(stamp_ns)
-        msg.header.frame_id = CAMERA_CHANNELS[cam]
+        msg.header.frame_id = f"{CAMERA_CHANNELS[cam]}_optical_frame"
         msg.k = [float(v) for v in c.intrinsic.reshape(-1)]
         msg.p = [float(c.intrinsic[0, 0]), 0.0, float(c.intrinsic[0, 2]), 0.0,
                  0.0, float(c.intrinsic[1, 1]), float(c.intrinsic[1, 2]), 0.0, 0.0, 0.0, 1.0, 0.0]
