@@ -6,7 +6,8 @@ camera messages (header stamps) through the live node's input path (:class:`Keyf
 parameters, keyframes every ``frame_dt``, a time jump back resets the history), so frames are grouped and
 history frames picked exactly as ``gem_node`` does. On every keyframe once the history is full it runs GEM
 and writes, stamped at the observation (the newest camera stamp of the frame), frame base_link:
-  * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels);
+  * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels at
+    observation + t, in base_link *at the observation*, as gem_node's clouds);
   * ``/gem/plan``: nav_msgs/Path of the planned waypoints (pose k stamped at observation + k·dt);
   * ``/gem/gaussians``: gem_msgs/GaussianWorld.
 When the bag holds ``/occ3d/ground_truth`` the forecasts at 0.5 ... 3 s are scored against the GT of
@@ -41,17 +42,20 @@ from bags.bag_reader import bag_messages, deserialize, open_bag
 from bags.bag_writer import AtomicBagWriter
 from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
                          ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
-                         occupancy_topic, raw_image_topic)
+                         occupancy_topic, optical_frame_id, raw_image_topic)
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
 from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
 from gem_core.data.occ3d import Occ3DLocator, load_labels
-from gem_core.metrics import OccupancyMetrics, PlanningMetrics
+from gem_core.gaussians import GaussianWorld, SlicedGaussians
+from gem_core.heads import plan_pose_at
 from gem_core.ingest.errors import InputRejected, RejectReason
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
+from gem_core.metrics import OccupancyMetrics, PlanningMetrics
+from gem_core.ingest.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
 GT_MATCH_NS = 100_000_000
@@ -159,7 +163,7 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
     wanted = [topics[t] for t in [TF_STATIC_TOPIC, ODOM_TOPIC, OCC3D_GT_TOPIC] + [camera_info_topic(c)
                                                                                for c in CAMERA_CHANNELS]
               if t in topics]
-    cam_to_ego: dict[str, np.ndarray] = {}
+    static = StaticTransforms()
     intrinsics: dict[str, np.ndarray] = {}
     stamps, poses, twists, gt = [], [], [], {}
     if not wanted:
@@ -168,8 +172,7 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
         msg = deserialize(reader, raw, conn.msgtype, bag)
         if conn.topic == TF_STATIC_TOPIC:
             for tf in msg.transforms:
-                if tf.header.frame_id == BASE_FRAME:
-                    cam_to_ego[tf.child_frame_id] = m.transform_to_matrix(tf)
+                static.add(tf.header.frame_id, tf.child_frame_id, m.transform_to_matrix(tf))
         elif conn.topic == ODOM_TOPIC:
             t, q = m.odometry_pose(msg)
             stamps.append(m.stamp_to_ns(msg.header.stamp))
@@ -181,9 +184,19 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
         else:
             channel = conn.topic.split("/")[1].upper()
             intrinsics[channel] = m.camera_info_matrix(msg)
+    # REP 103: base_link -> cam_x -> cam_x_optical_frame; bags of converter version 1 had the optical pose
+    # directly under the body name
+    cam_to_ego: dict[str, np.ndarray] = {}
+    for c in CAMERA_CHANNELS:
+        found = static.lookup(BASE_FRAME, optical_frame_id(c))
+        if found is None and static.lookup(frame_id(c), optical_frame_id(c)) is None:
+            found = static.lookup(BASE_FRAME, frame_id(c))
+        if found is not None:
+            cam_to_ego[frame_id(c)] = found
     missing_tf = [c for c in CAMERA_CHANNELS if frame_id(c) not in cam_to_ego]
     if missing_tf:
-        raise BagInputError(f"{TF_STATIC_TOPIC} has no base_link -> {[frame_id(c) for c in missing_tf]} transform")
+        raise BagInputError(f"{TF_STATIC_TOPIC} has no base_link -> {[optical_frame_id(c) for c in missing_tf]} "
+                            f"transform")
     missing_k = [c for c in CAMERA_CHANNELS if c not in intrinsics]
     if missing_k:
         raise BagInputError(f"bag has no CameraInfo on {[camera_info_topic(c) for c in missing_k]}")
@@ -405,6 +418,26 @@ def occ3d_ground_truth(occ3d: Occ3DLocator, scene: str, grid: GridConfig = OCC3D
     return out
 
 
+def observation_frame_slices(world: Any, cfg: ModelConfig) -> bool:
+    """Whether ``world`` can be sliced straight into the ego frame at the observation (decoupled velocities)."""
+    return isinstance(world, GaussianWorld) and cfg.velocity_mode == "decoupled"
+
+
+def slice_for_output(world: Any, cfg: ModelConfig, horizons: Sequence[float], eval_times: Sequence[float],
+                     device: str) -> SlicedGaussians:
+    """One SlicedGaussians for one splat call: first the written horizons in the ego frame at the observation
+    (what the clouds' header, base_link at the observation stamp, says; ``slice_at(t, frame_time=0.0)``, or in
+    the ego frame at t when the world has no ego-induced velocity, moved afterwards by the plan), then the
+    scored times in the ego frame at each time (where Occ3D's ground truth lives)."""
+    written = torch.tensor([list(horizons)], dtype=torch.float32, device=device)
+    scored = torch.tensor([list(eval_times)], dtype=torch.float32, device=device)
+    out = world.slice_at(written, frame_time=0.0) if observation_frame_slices(world, cfg) else world.slice_at(written)
+    ego = world.slice_at(scored)
+    return SlicedGaussians(means=torch.cat([out.means, ego.means], dim=1), covariances=out.covariances,
+                           opacity=torch.cat([out.opacity, ego.opacity], dim=1), class_probs=out.class_probs,
+                           times=torch.cat([out.times, ego.times], dim=1))
+
+
 def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelConfig, opts: InferOptions,
                   overwrite: bool = False, occ3d: Occ3DLocator | None = None
                   ) -> tuple[Path, int, dict[str, Any] | None]:
@@ -433,7 +466,6 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
             feed.rejected[RejectReason.ODOM_IMPLAUSIBLE] = ctx.odom_rejected
         conns = [c for c in reader.connections if c.topic in cams]
         eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
-        times = list(opts.horizons) + eval_times
         with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
             writer.set_custom_data("gem.source_bag", str(bag))
             total = sum(c.msgcount for c in conns)
@@ -447,7 +479,7 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
                 inp = history_input(frames, ctx, cfg).to(opts.device)
                 with torch.no_grad():
                     out = model(inp)
-                    sliced = out.world.slice_at(torch.tensor([times], dtype=torch.float32, device=opts.device))
+                    sliced = slice_for_output(out.world, cfg, opts.horizons, eval_times, opts.device)
                     sparse = splat_sparse(sliced, grid, min_probability=opts.min_probability)
                 t_idx = sparse.indices[:, 1].cpu().numpy()
                 centres = sparse.centres.cpu().numpy()
@@ -455,7 +487,11 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
                 prob = sparse.probability.cpu().numpy()
                 for h, horizon in enumerate(opts.horizons):
                     sel = t_idx == h
-                    pts = m.occupancy_points(centres[sel], labels[sel], probability=prob[sel])
+                    xyz = centres[sel]
+                    if not observation_frame_slices(out.world, cfg):  # ego at t -> ego at the observation
+                        pose = plan_pose_at(out.waypoints, float(horizon), dt=cfg.frame_dt)[0].tolist()
+                        xyz = transform_points(planar_pose_matrix(*pose), xyz)
+                    pts = m.occupancy_points(xyz, labels[sel], probability=prob[sel])
                     writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
                 waypoints = out.waypoints[0].detach().cpu().numpy()
                 dt_ns = int(round(cfg.frame_dt * 1e9))

@@ -8,7 +8,9 @@ plan -> Path; world -> gem_msgs/GaussianWorld + MarkerArray. ``~/query_occupancy
 at any t in the horizon without re-running the encoder.
 
 Time: forecast t is seconds after the newest synchronised camera stamp (the observation); outputs carry
-header.stamp = the observation and frame_id = ``base_frame``.
+header.stamp = the observation, and every output is expressed in the frame its header names at that stamp:
+the clouds in ``output_frame`` (``base_frame`` at the observation, or ``odom_frame``), the plan and markers
+in ``base_frame`` (docs/interfaces.md "gem_node's outputs").
 
 Run: ``ros2 run gem_ros gem_node --ros-args --params-file gem_ros/config/gem_node.yaml`` or
 ``gem_node`` / ``python -m gem_ros.node`` with the same arguments.
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import hashlib
 import importlib.util
 import math
 import sys
@@ -26,6 +29,7 @@ import time
 from collections import Counter
 from concurrent.futures import Future
 from dataclasses import dataclass
+from pathlib import Path as FilePath  # nav_msgs' Path is the message
 from typing import Any, Callable
 
 import numpy as np
@@ -33,6 +37,7 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -51,11 +56,36 @@ from gem_core.splat import splat_sparse
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
-from gem_ros.params import (NodeParams, ParameterError, declare_node_params, horizon_topic_suffix,
-                            is_shipped_config, model_config, output_grid)
 from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
+from gem_core.ingest.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
+from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
+from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
+                            horizon_topic_suffix, is_shipped_config, model_config, output_grid)
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
+
+
+def _model_card(checkpoint: str) -> str:
+    """The title of the MODEL_CARD.md beside ``checkpoint`` when it describes that file, else ''."""
+    if not checkpoint:
+        return ""
+    card = FilePath(checkpoint).with_name("MODEL_CARD.md")
+    try:
+        title = card.read_text(encoding="utf-8").splitlines()[0].lstrip("# ").strip()
+    except (OSError, IndexError, UnicodeDecodeError):
+        return ""
+    return f"{card}: {title}" if FilePath(checkpoint).name in title else ""
+
+
+def _file_sha256(path: str) -> str:
+    """sha256 hex digest of a file ('' for no path)."""
+    if not path:
+        return ""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _release_free_memory() -> None:
@@ -89,12 +119,14 @@ class Forecast:
         waypoints: [1, K, 2] planned positions, metres, waypoint k at (k + 1) * frame_dt.
         observation_ns: stamp of the newest frame it was inferred from (t = 0), ns.
         horizon: s, the largest valid query time.
+        observation_pose: [4, 4] float64 base -> odom pose at the observation (from odometry), or None.
     """
 
     world: GaussianWorld
     waypoints: torch.Tensor
     observation_ns: int
     horizon: float
+    observation_pose: np.ndarray | None = None
 
 
 class ForecastRunner:
@@ -222,24 +254,42 @@ class ForecastRunner:
             out = self.model(inp, features=features)
             world, waypoints = out.world, out.waypoints
         return Forecast(world=world, waypoints=waypoints, observation_ns=now.stamp_ns,
-                        horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt))
+                        horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt),
+                        observation_pose=np.asarray(now.pose, dtype=np.float64))
 
     @torch.inference_mode()
     def occupancy(self, forecast: Forecast, times_s: list[float], min_probability: float,
-                  classes: list[int] | None = None, min_alpha: float = 0.0
+                  classes: list[int] | None = None, min_alpha: float = 0.0, in_odom: bool = False
                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Occupied voxels at each query time: per time (centres [P, 3] m, labels [P], probability [P]).
 
+        The centres are in the ego frame *at the observation* (t = 0; base_frame at the forecast's stamp), or
+        with ``in_odom`` in the odom frame (through the odometry pose at the observation): the frame and stamp
+        the published header names, for every t. With decoupled velocities the world is sliced there directly
+        (``GaussianWorld.slice_at(t, frame_time=0.0)``: the grid box stays around the observed ego); a model
+        with one unified velocity (or full 4D covariances) cannot tell its static world from the ego's motion,
+        so its ego-frame-at-t voxels are moved by the planned ego pose at t instead.
+
         min_alpha: gem_core.splat.splat_sparse's approximation (0 = exact).
         """
-        sliced = forecast.world.slice_at(torch.tensor([times_s], dtype=torch.float32, device=self.device))
+        times = torch.tensor([times_s], dtype=torch.float32, device=self.device)
+        direct = isinstance(forecast.world, GaussianWorld) and self.cfg.velocity_mode == "decoupled"
+        sliced = forecast.world.slice_at(times, frame_time=0.0) if direct else forecast.world.slice_at(times)
         occ = splat_sparse(sliced, self.grid, min_probability=min_probability, classes=classes,
                            backend=self.splat_backend, min_alpha=min_alpha)
         t_index = occ.indices[:, 1].cpu().numpy()
         centres, labels, prob = occ.centres.cpu().numpy(), occ.labels.cpu().numpy(), occ.probability.cpu().numpy()
         # The voxels come ordered by time index: cut them into per-time views, no masks over all of them.
         bounds = np.searchsorted(t_index, np.arange(len(times_s) + 1))
-        return [(centres[a:b], labels[a:b], prob[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+        out = [(centres[a:b], labels[a:b], prob[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+        if not direct:
+            out = [(transform_points(planar_pose_matrix(*self.plan_pose(forecast, t)), c), lab, p)
+                   for t, (c, lab, p) in zip(times_s, out)]
+        if in_odom:
+            if forecast.observation_pose is None:
+                raise ValueError("output in the odom frame needs the odometry pose of the observation")
+            out = [(transform_points(forecast.observation_pose, c), lab, p) for c, lab, p in out]
+        return out
 
     @torch.inference_mode()
     def plan_pose(self, forecast: Forecast, t: float) -> tuple[float, float, float]:
@@ -282,7 +332,10 @@ class GemNode(Node):
                          "pass checkpoint:=<file from gem-train>.", "!" * 72):
                 log.warning(line)
         n = self.cfg.num_cameras
-        self.camera_names = [str(f) for f in self.p.camera_frames]
+        self.camera_names = [str(f) for f in self.p.camera_frames]                   # TF frames (optical)
+        self.camera_labels = [f.removesuffix("_optical_frame") for f in self.camera_names]  # in logs, diagnostics
+        self.static_tf = StaticTransforms()
+        self._warned_extrinsics = False
         self.cam_to_ego = conv.extrinsics_from_list(self.p.camera_extrinsics, n)
         self.extrinsics_source = ["parameter"] * n
         self.infos: list[tuple[np.ndarray, tuple[int, int]] | None] = [None] * n
@@ -309,6 +362,12 @@ class GemNode(Node):
         self.forecast: Forecast | None = None
         self.last_outputs: list[str] = []         # what the last inference computed and published
         self.last_stages: dict[str, float] = {}   # seconds per stage of the last inference
+        # /diagnostics levels say how things are now: counters are looked at over the last diagnostics_window
+        self.reject_window = CounterWindow(self.p.diagnostics_window)
+        self.output_window = CounterWindow(self.p.diagnostics_window)
+        self.camera_window = CounterWindow(self.p.diagnostics_window)
+        self.checkpoint_sha256 = _file_sha256(self.p.checkpoint)
+        self.model_card = _model_card(self.p.checkpoint)
 
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
@@ -341,22 +400,40 @@ class GemNode(Node):
             if self.p.publish_gaussians else None
         self.marker_pub = self.create_publisher(MarkerArray, "~/gaussian_markers", out_qos) \
             if self.p.publish_markers else None
+        self._marker_qos = out_qos
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(QueryOccupancy, "~/query_occupancy", self._on_query, callback_group=services)
         self.create_timer(self.p.diagnostics_period, self._publish_diagnostics, callback_group=timers)
         if self.p.inference_trigger == "fixed_rate":
             self.create_timer(1.0 / self.p.inference_rate, self._trigger, callback_group=timers)
 
+        log.info(f"gem_node checkpoint: {self.p.checkpoint or '(none: randomly initialised)'}"
+                 + (f" (sha256 {self.checkpoint_sha256[:16]})" if self.checkpoint_sha256 else "")
+                 + (f", model card {self.model_card}" if self.model_card else ""))
         log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
                  f"device {self.p.device} (encoder {str(self.runner.encoder_dtype).removeprefix('torch.')}, "
                  f"{self.runner.runtime}), "
                  f"trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
 
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        """``ros2 param set`` on a run-time parameter (gem_ros.params.RUNTIME_PARAMETERS): validated as at
+        start-up, then used from the next inference or query; read-only ones are refused by rclpy itself."""
+        try:
+            new = apply_runtime_changes(self.p, {p.name: p.value for p in params})
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if new.publish_markers and self.marker_pub is None:
+            self.marker_pub = self.create_publisher(MarkerArray, "~/gaussian_markers", self._marker_qos)
+        self.p = new
+        self.get_logger().info("parameters changed: " + ", ".join(f"{p.name}={p.value!r}" for p in params))
+        return SetParametersResult(successful=True)
+
     # --- bookkeeping ---------------------------------------------------------------------------------
     def _reject(self, exc: InputRejected, camera: int | None = None) -> None:
         """Count and log (throttled) one rejected input. Call with ``self.lock`` held."""
         self.rejected[exc.reason] += 1
-        where = "odometry" if camera is None else self.camera_names[camera]
+        where = "odometry" if camera is None else self.camera_labels[camera]
         if camera is not None:
             self.rejected_by_camera[(camera, exc.reason)] += 1
         self.get_logger().warning(f"rejected input from {where}: {exc} (total {exc.reason.value}: "
@@ -396,15 +473,22 @@ class GemNode(Node):
         self.infos[cam] = info
 
     def _on_tf_static(self, msg) -> None:  # tf2_msgs/TFMessage
+        """Camera extrinsics from /tf_static, chains composed (REP 103: base_frame -> cam_x -> cam_x_optical_frame).
+        A camera frame named without ``_optical_frame`` whose optical child is not published is taken as it is
+        (bags of converter version 1 put the optical pose there)."""
         for tr in msg.transforms:
-            if tr.header.frame_id.lstrip("/") != self.p.base_frame or tr.child_frame_id not in self.camera_names:
-                continue
-            cam = self.camera_names.index(tr.child_frame_id)
             try:
-                self.cam_to_ego[cam] = conv.transform_to_matrix(tr.transform)
-                self.extrinsics_source[cam] = "/tf_static"
+                self.static_tf.add(tr.header.frame_id, tr.child_frame_id, conv.transform_to_matrix(tr.transform))
             except ValueError as exc:
                 self.get_logger().warning(f"/tf_static {tr.child_frame_id}: {exc}", throttle_duration_sec=2.0)
+        for cam, frame in enumerate(self.camera_names):
+            found = self.static_tf.lookup(self.p.base_frame, frame)
+            legacy = frame.removesuffix("_optical_frame")
+            if found is None and legacy != frame and self.static_tf.lookup(legacy, frame) is None:
+                found = self.static_tf.lookup(self.p.base_frame, legacy)
+            if found is not None:
+                self.cam_to_ego[cam] = found
+                self.extrinsics_source[cam] = "/tf_static"
 
     # The input callbacks share one mutually exclusive callback group: they run one at a time, in order, so
     # the frames they keep need no lock between taking them from ``pending`` and adding them to the history.
@@ -559,6 +643,10 @@ class GemNode(Node):
                     self._reject(exc, self._camera_of(exc))
                     self._drop_frames(frames)
             except Exception as exc:  # the node must keep running; the failure is counted and logged
+                if not self.context.ok():  # Ctrl-C mid-inference: rclpy shut down under a publish; just stop
+                    with self.lock:
+                        jobs, self._jobs = self._jobs, []
+                    break
                 with self.lock:
                     self.rejected[RejectReason.INFERENCE_FAILED] += 1
                 self.get_logger().error(f"inference failed: {type(exc).__name__}: {exc}", throttle_duration_sec=2.0)
@@ -618,6 +706,13 @@ class GemNode(Node):
 
     def _infer_and_publish(self, frames: list[SyncedFrame], cam_to_ego: np.ndarray,
                            infos: list, ready_wall: float) -> None:
+        fallback = [c for c, src in zip(self.camera_labels, self.extrinsics_source) if src == "parameter"]
+        if fallback and not self._warned_extrinsics:  # once: a /tf_static that never arrived is no silent fallback
+            self._warned_extrinsics = True
+            self.get_logger().warning(
+                f"no /tf_static transform {self.p.base_frame} -> camera frame for {', '.join(fallback)} (looked for "
+                f"{', '.join(self.camera_names[self.camera_labels.index(c)] for c in fallback)}): using parameter "
+                f"camera_extrinsics (a bag played without transient-local /tf_static, or no tf2_msgs?)")
         raw = self.p.image_transport == "raw"
         stages: dict[str, float] = {}
         t0 = time.monotonic()
@@ -643,17 +738,19 @@ class GemNode(Node):
             self.forecast = forecast
             self.forecast_ready_wall = ready_wall
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
+        cloud_header = Header(frame_id=self.p.output_frame, stamp=header.stamp)
+        in_odom = self.p.output_frame != self.p.base_frame
         wanted = [(h, pub) for h, pub in zip(self.p.horizons, self.cloud_pubs) if self._wanted(pub)]
         stages["splat"] = stages["publish"] = 0.0
         for h, pub in wanted:  # each cloud goes out as soon as it is ready
             self._run_jobs()
             t0 = time.monotonic()
             (centres, labels, prob), = self.runner.occupancy(forecast, [h], self.p.min_probability,
-                                                                     min_alpha=self.p.splat_min_alpha)
+                                                             min_alpha=self.p.splat_min_alpha, in_odom=in_odom)
             t1 = time.monotonic()
             # Published here, not handed to another thread: the splat keeps both cores busy, so a second thread
             # only slows it (measured: splat +12 %, publish 2x, end to end no better).
-            pub.publish(conv.occupancy_cloud(header, centres, labels, prob))
+            pub.publish(conv.occupancy_cloud(cloud_header, centres, labels, prob))
             stages["splat"] += t1 - t0
             stages["publish"] += time.monotonic() - t1
         latency = time.monotonic() - ready_wall
@@ -664,7 +761,7 @@ class GemNode(Node):
         if self.world_pub is not None and self._wanted(self.world_pub):
             self.world_pub.publish(conv.gaussian_world_msg(header, forecast.world, forecast.horizon))
             outputs.append("gaussians")
-        if self.marker_pub is not None and self._wanted(self.marker_pub):
+        if self.p.publish_markers and self.marker_pub is not None and self._wanted(self.marker_pub):
             self.marker_pub.publish(conv.gaussian_markers(header, forecast.world, self.p.max_markers))
             outputs.append("gaussian_markers")
         every = self.p.memory_trim_every
@@ -714,8 +811,10 @@ class GemNode(Node):
         if not 0.0 < min_p <= 1.0:
             response.message = f"min_probability {min_p} must be in (0, 1]"
             return response
-        runner, min_alpha = self.runner, self.p.splat_min_alpha
-        job = self._submit(lambda: (runner.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha)[0],
+        runner, min_alpha, frame = self.runner, self.p.splat_min_alpha, self.p.output_frame
+        in_odom = frame != self.p.base_frame
+        job = self._submit(lambda: (runner.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha,
+                                                     in_odom=in_odom)[0],
                                     runner.plan_pose(forecast, t)))
         try:
             (centres, labels, prob), pose = job.result(timeout=self.p.query_timeout)
@@ -727,7 +826,7 @@ class GemNode(Node):
             response.message = f"query failed: {type(exc).__name__}: {exc}"
             return response
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
-        response.occupancy = conv.occupancy_cloud(header, centres, labels, prob)
+        response.occupancy = conv.occupancy_cloud(Header(frame_id=frame, stamp=header.stamp), centres, labels, prob)
         response.planned_pose = conv.pose_stamped(header, *pose)
         response.observation_stamp = header.stamp
         response.stamp = conv.ns_to_stamp(forecast.observation_ns + int(round(t * NS)))
@@ -790,7 +889,7 @@ class GemNode(Node):
         for cam, last in enumerate(self.last_receipt):
             ref = self.started if last is None else last
             if now - ref > self.p.camera_timeout:
-                out.append(self.camera_names[cam])
+                out.append(self.camera_labels[cam])
         return out
 
     def _publish_diagnostics(self) -> None:
@@ -819,36 +918,50 @@ class GemNode(Node):
                 "encoder_dtype": str(self.runner.encoder_dtype).removeprefix("torch."),
                 "network_runtime": self.runner.runtime,
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
-                "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_names, self.extrinsics_source)),
+                "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_labels, self.extrinsics_source)),
                 "odom_relocalisations": str(self.odom_gate.relocalisations),
                 "seconds_since_synchronised_frame": f"{since_sync:.1f}",
             }
+            values["checkpoint"] = self.p.checkpoint
+            values["checkpoint_sha256"] = self.checkpoint_sha256
+            values["model_card"] = self.model_card
+            inferences, has_forecast = self.inferences, self.forecast is not None
         for reason in RejectReason:
             values[f"rejected.{reason.value}"] = str(rejected.get(reason, 0))
-        level, message = DiagnosticStatus.OK, "running"
-        if stale:
-            level, message = DiagnosticStatus.WARN, f"no inference possible: stale cameras {', '.join(stale)}"
-        elif since_sync > self.p.camera_timeout and all(t is not None for t in self.last_receipt):
+        now = time.monotonic()
+        recent = self.reject_window.update(now, {r.value: c for r, c in rejected.items()})
+        level, message = pipeline_level(stale, len(self.camera_names), recent, has_forecast, self.p.diagnostics_window)
+        if not stale and since_sync > self.p.camera_timeout and all(t is not None for t in self.last_receipt):
             # every camera sends, yet no frame forms: their stamps disagree (named when one camera is off)
-            level, message = DiagnosticStatus.WARN, (
+            level, message = max(level, 1), (
                 f"no synchronised frame for {since_sync:.1f} s: " + (", ".join(
                     f"{self.camera_names[c]} stamps {off / 1e6:+.0f} ms off the others" for c, off in out_of_sync.items())
                     or "the camera stamps do not agree") + f" (sync_tolerance {self.p.sync_tolerance * 1e3:.0f} ms)")
-        elif sum(rejected.values()):
-            level, message = DiagnosticStatus.WARN, "some inputs rejected: " + ", ".join(
-                f"{r.value}={c}" for r, c in rejected.items() if c)
-        statuses = [DiagnosticStatus(level=level, name="gem_node: pipeline", message=message, hardware_id="gem_node",
-                                     values=[KeyValue(key=k, value=v) for k, v in values.items()])]
-        for cam, name in enumerate(self.camera_names):
-            cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}
+        produced = self.output_window.update(now, {"forecasts": inferences}).get("forecasts", 0)
+        window = min(self.p.diagnostics_window, max(now - self.started, 1e-3))
+        expected = self.p.keyframe_rate if self.p.inference_trigger == "keyframe" else self.p.inference_rate
+        rate, rate_message, hz = rate_level(produced, window, expected, len(stale) < len(self.camera_names))
+        statuses = [DiagnosticStatus(level=bytes([level]), name="gem_node: pipeline", message=message,
+                                     hardware_id="gem_node",
+                                     values=[KeyValue(key=k, value=v) for k, v in values.items()]),
+                    DiagnosticStatus(level=bytes([rate]), name="gem_node: output rate", message=rate_message,
+                                     hardware_id="gem_node",
+                                     values=[KeyValue(key="forecast_hz", value=f"{hz:.2f}"),
+                                             KeyValue(key="expected_hz", value=f"{expected:g}"),
+                                             KeyValue(key="window_s", value=f"{window:g}")])]
+        recent_by_camera = self.camera_window.update(now, {f"{ci}:{r.value}": c for (ci, r), c in by_camera.items()})
+        for cam, name in enumerate(self.camera_labels):
+            cam_counts = {r.value: c for (ci, r), c in by_camera.items() if ci == cam and c}   # since start
+            cam_recent = [k for k in recent_by_camera if k.startswith(f"{cam}:")]
             is_stale = name in stale
             off = out_of_sync.get(cam)
             message = ("stale: no messages" if is_stale else
                        f"out of sync: stamps {off / 1e6:+.0f} ms from the others (sync_tolerance "
                        f"{self.p.sync_tolerance * 1e3:.0f} ms)" if off is not None else
-                       "rejected inputs" if cam_counts else "ok")
+                       f"inputs rejected in the last {self.p.diagnostics_window:g} s" if cam_recent else "ok")
             statuses.append(DiagnosticStatus(
-                level=DiagnosticStatus.WARN if (is_stale or cam_counts or off is not None) else DiagnosticStatus.OK,
+                level=DiagnosticStatus.STALE if is_stale else (DiagnosticStatus.WARN if (cam_recent or off is not None)
+                                                               else DiagnosticStatus.OK),
                 name=f"gem_node: camera {name}", hardware_id=name, message=message,
                 values=[KeyValue(key=f"rejected.{k}", value=str(v)) for k, v in cam_counts.items()]
                 + [KeyValue(key="stale", value=str(is_stale).lower()),

@@ -20,15 +20,17 @@ gem_node:
       - /cam_back/camera_info
       - /cam_back_left/camera_info
       - /cam_back_right/camera_info
-    # TF frame ids of the cameras (optical frames), same order as camera_topics; looked up on /tf_static
-    # as base_frame -> camera frame.
+    # TF frame ids of the cameras' optical frames (REP 103: x right, y down, z forward), same order as
+    # camera_topics; looked up on /tf_static as base_frame -> camera frame, chains composed (base_frame ->
+    # cam_x -> cam_x_optical_frame). A frame whose name ends in _optical_frame but that is not published
+    # is taken from its body name (bags of converter version 1).
     camera_frames:
-      - cam_front
-      - cam_front_right
-      - cam_front_left
-      - cam_back
-      - cam_back_left
-      - cam_back_right
+      - cam_front_optical_frame
+      - cam_front_right_optical_frame
+      - cam_front_left_optical_frame
+      - cam_back_optical_frame
+      - cam_back_left_optical_frame
+      - cam_back_right_optical_frame
     # Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, qz, qw) in
     # camera order; replaced per camera by /tf_static when it arrives.
     camera_extrinsics: [
@@ -107,8 +109,13 @@ gem_node:
     inference_rate: 2.0
     # Ego frame id: output clouds, plan and markers are in it.
     base_frame: base_link
-    # Frame id of the odometry pose (informational).
+    # Frame id of the odometry pose (the frame output_frame may select).
     odom_frame: odom
+    # Frame of the occupancy clouds and the query service's cloud, always at the observation stamp their
+    # header carries: base_frame (default: the ego frame at the observation, the frame the plan is in;
+    # static voxels stay put over the horizon, only moving objects move) or odom_frame (the same points
+    # moved by the odometry pose at the observation). Either way TF draws every horizon where it belongs.
+    output_frame: base_link
     # s: the 6 camera stamps of a synchronised frame span at most this.
     sync_tolerance: 0.05
     # s of history kept (frames older than newest - history_length are dropped); must cover the model's
@@ -149,3 +156,7 @@ gem_node:
     time_jump_threshold: 1.0
     # s between /diagnostics messages.
     diagnostics_period: 1.0
+    # s of the past that /diagnostics levels judge (rejected inputs, output rate): a fault raises WARN and
+    # the level returns to OK once this long has passed without it, as diagnostic_updater's windowed
+    # statuses do.
+    diagnostics_window: 10.0
