@@ -850,7 +850,7 @@ class GemNode(Node):
             return f"stale cameras {', '.join(stale)}"
         if out_of_sync:
             return "cameras out of sync: " + ", ".join(
-                f"{self.camera_names[c]} {off / 1e6:+.0f} ms" for c, off in out_of_sync.items())
+                f"{self.camera_labels[c]} {off / 1e6:+.0f} ms" for c, off in out_of_sync.items())
         return "no new synchronised keyframe with odometry"
 
     def _stale_world(self) -> str:
@@ -935,7 +935,7 @@ class GemNode(Node):
             # every camera sends, yet no frame forms: their stamps disagree (named when one camera is off)
             level, message = max(level, 1), (
                 f"no synchronised frame for {since_sync:.1f} s: " + (", ".join(
-                    f"{self.camera_names[c]} stamps {off / 1e6:+.0f} ms off the others" for c, off in out_of_sync.items())
+                    f"{self.camera_labels[c]} stamps {off / 1e6:+.0f} ms off the others" for c, off in out_of_sync.items())
                     or "the camera stamps do not agree") + f" (sync_tolerance {self.p.sync_tolerance * 1e3:.0f} ms)")
         produced = self.output_window.update(now, {"forecasts": inferences}).get("forecasts", 0)
         window = min(self.p.diagnostics_window, max(now - self.started, 1e-3))

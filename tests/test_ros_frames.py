@@ -199,8 +199,9 @@ def test_ctrl_c_during_an_inference_exits_cleanly():
     keyframes = sorted(read_ground_truth(BAG))
     inputs = read_inputs(BAG, keyframes[4] + NS // 2)
     domain = private_domain_id()
+    # the queries below come long after the last frame on purpose: lift the stale-world refusal
     node = NodeProcess(domain, ("-p", "network_runtime:=eager", "-p", "publish_markers:=false",
-                                "-p", "publish_gaussians:=false"))
+                                "-p", "publish_gaussians:=false", "-p", "max_world_age:=600.0"))
     probe = GraphProbe(domain)
     try:
         first = "/gem_node/occupancy/t0500ms"
