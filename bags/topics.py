@@ -1,6 +1,6 @@
 """Default topic names, frame ids and message types of a converted nuScenes bag.
 
-These are the project's conventions (``/work/shared/DESIGN.md`` "Conventions"), shared with the node's
+These are the project's conventions (docs/interfaces.md, "gem_node's outputs", and the README's "Using it"), shared with the node's
 defaults so that a converted bag plays straight into ``gem_node``. nuScenes channels (``CAM_FRONT``)
 become ROS names in lower case (``cam_front``), used both in topic names and as TF frame ids.
 """
