@@ -196,11 +196,7 @@ def load_annotations(path: str | Path) -> Occ3DAnnotations:
         Occ3DFormatError: not JSON, splits missing, or ``scene_infos`` not a mapping of mappings.
     """
     path = Path(path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            ann = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
+    ann = _read_annotations_json(path)
     splits = _splits_of(ann, path)
     gt_paths: dict[tuple[str, str], str] = {}
     timestamps: dict[tuple[str, str], int] = {}
@@ -237,12 +233,15 @@ def load_annotation_splits(path: str | Path) -> dict[str, list[str]]:
         Occ3DFormatError: not JSON, or ``train_split``/``val_split`` missing or not lists of names.
     """
     path = Path(path)
+    return _splits_of(_read_annotations_json(path), path)
+
+
+def _read_annotations_json(path: Path) -> object:
     try:
         with open(path, encoding="utf-8") as f:
-            ann = json.load(f)
+            return json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise Occ3DFormatError(f"Occ3D annotations {path} is not valid JSON: {exc}") from exc
-    return _splits_of(ann, path)
 
 
 def _splits_of(ann: object, path: Path) -> dict[str, list[str]]:
