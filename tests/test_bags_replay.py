@@ -122,10 +122,12 @@ def test_replay_timing_and_latched_tf_static(bag: Path, tmp_path: Path) -> None:
 
 def test_replay_fast_loop_and_ctrl_c(bag: Path, tmp_path: Path) -> None:
     env = ros_env()
-    probe, out = start_probe(tmp_path, env, duration=5.5)
+    probe, out = start_probe(tmp_path, env, duration=8.5)
     replay = subprocess.Popen(replay_cmd(bag, "--rate", "2", "--loop", "--topics", "/cam_front/image_raw/compressed"),
                               env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.5)  # 1 s delay + more than two passes of the 2 s bag at 2x
+    # 1 s delay + the replay's start-up (bag open, type checks: ~1-2 s on a loaded 2-core machine) + two passes of
+    # the 2 s bag at 2x, with room: a loop must have happened by then on any machine
+    time.sleep(7.0)
     replay.send_signal(signal.SIGINT)
     _, err = replay.communicate(timeout=10)
     assert replay.returncode == 0, err
