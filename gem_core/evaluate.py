@@ -201,7 +201,7 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
 
     from gem_core.data import collate_samples
     from gem_core.losses import coarsen_labels
-    from gem_core.train import coarsening_factor, predict_probabilities
+    from gem_core.train import coarsening_factor, predict_probabilities, supervised_times
 
     if baseline not in BASELINES:
         raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
@@ -227,9 +227,8 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
             pred = cur[:, None].expand_as(labels)
             pred_now = cur
         else:
-            times = torch.cat([torch.zeros_like(batch.future_times[:, :1]), batch.future_times], dim=1)
             probs, out = predict_probabilities(model, batch, grid, static_world=baseline == "motion-off",
-                                               times=times)
+                                               times=supervised_times(batch, present=True))
             pred_all = probs.argmax(-1)
             pred, pred_now = pred_all[:, 1:], pred_all[:, 0]
             if plan is None:
