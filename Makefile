@@ -13,6 +13,9 @@ PY := $(VPREFIX)/bin/python
 SITE := $(VENV)/lib/python3.11/site-packages
 STAMPS := $(VENV)/.stamps
 PYTEST_ARGS ?=
+# Parallel test processes of the fast tier (pytest-xdist; each module's tests stay on one worker, which shares
+# the module's node; each worker gets cores / workers torch threads: tests/conftest.py). 0 = one process.
+TEST_WORKERS ?= 2
 
 MSG_FILES := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv vendor/*/msg/*.msg) msg_defs/CMakeLists.txt msg_defs/package.xml
 KERNEL_SOURCES := $(wildcard gem_core/kernels/*.cpp gem_core/kernels/*.py)
@@ -70,7 +73,7 @@ sample: $(SAMPLE_BAG)/metadata.yaml
 # leave the slow tier out). test-slow: only the slow tier (long learning runs, PAPER-size passes).
 test:
 	$(MAKE) --no-print-directory -j2 setup sample
-	source ./env.sh && python -m pytest -q -p no:cacheprovider --durations=15 $(PYTEST_ARGS) tests
+	source ./env.sh && python -m pytest -q -p no:cacheprovider --durations=15 -n $(TEST_WORKERS) --dist loadscope $(PYTEST_ARGS) tests
 
 test-slow:
 	$(MAKE) --no-print-directory -j2 setup sample

@@ -8,7 +8,6 @@ the rig of ``gem_core.data.synth.rig`` (the node's default extrinsics) at a smal
 from __future__ import annotations
 
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from gem_core.data.synth.rig import make_cameras
+from gem_tools.domains import lease_domain_id
 from gem_ros.conversions import ns_to_stamp
 from gem_ros.params import CAMERA_CHANNELS
 
@@ -40,8 +40,9 @@ TINY_MODEL_ARGS = ("-p", "model_num_gaussians:=256", "-p", "model_image_size:=[6
 
 
 def private_domain_id() -> int:
-    """A random ROS_DOMAIN_ID in 100..230 (a private graph for one test module or benchmark)."""
-    return random.SystemRandom().randint(100, 230)
+    """A ROS_DOMAIN_ID in 100..230 that no other process on this machine holds (a private graph for one test
+    module or benchmark; :func:`gem_tools.domains.lease_domain_id`)."""
+    return lease_domain_id()
 
 
 def ros_env(domain_id: int) -> dict[str, str]:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 
 from bags.convert_nuscenes import main as convert_main
+from gem_tools.domains import lease_domain_id
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,7 +33,8 @@ SUBSCRIBER = textwrap.dedent("""
         TFMessage = None
     from rosgraph_msgs.msg import Clock
 
-    out_path, duration = sys.argv[1], float(sys.argv[2])
+    import os
+    out_path, stop_path, duration = sys.argv[1], sys.argv[2], float(sys.argv[3])
     rclpy.init()
     node = Node("bag_replay_probe")
     got = {"image": [], "info": [], "tf_static": [], "clock": []}
@@ -52,11 +53,20 @@ SUBSCRIBER = textwrap.dedent("""
                                  lambda m: got["tf_static"].append(sorted(t.child_frame_id for t in m.transforms)),
                                  latched)
     node.create_subscription(Clock, "/clock", lambda m: got["clock"].append(stamp(m.clock)), 10)
+    def dump():  # what has arrived so far, replaced atomically (the test polls it)
+        with open(out_path + ".tmp", "w") as f:
+            json.dump(got, f)
+        os.replace(out_path + ".tmp", out_path)
+
     print("ready", flush=True)
-    end = time.monotonic() + duration
-    while time.monotonic() < end:
+    end = time.monotonic() + duration  # a safety limit: the test stops the probe by creating stop_path
+    next_dump = 0.0
+    while time.monotonic() < end and not os.path.exists(stop_path):
         rclpy.spin_once(node, timeout_sec=0.01)
-    json.dump(got, open(out_path, "w"))
+        if time.monotonic() >= next_dump:
+            dump()
+            next_dump = time.monotonic() + 0.2
+    dump()
     node.destroy_node()
     rclpy.shutdown()
 """)
@@ -72,24 +82,49 @@ def bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def ros_env() -> dict[str, str]:
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(random.randint(100, 200))
+    env["ROS_DOMAIN_ID"] = str(lease_domain_id())
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 
 
-def start_probe(tmp_path: Path, env: dict[str, str], duration: float) -> tuple[subprocess.Popen, Path]:
-    script = tmp_path / "probe.py"
-    script.write_text(SUBSCRIBER)
-    out = tmp_path / "probe.json"
-    proc = subprocess.Popen([sys.executable, str(script), str(out), str(duration)], env=env, stdout=subprocess.PIPE,
-                            text=True)
-    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-    return proc, out
+class Probe:
+    """A subscriber process on the replay's topics; it records until :meth:`stop` (or 60 s), and its record so
+    far can be read while it runs (:meth:`received`). Waiting on what arrived, not on sleeps, keeps these
+    tests right on a loaded machine, where the replay's start-up alone can take seconds."""
+
+    def __init__(self, tmp_path: Path, env: dict[str, str]) -> None:
+        script = tmp_path / "probe.py"
+        script.write_text(SUBSCRIBER)
+        self.out, self.stop_file = tmp_path / "probe.json", tmp_path / "probe.stop"
+        self.proc = subprocess.Popen([sys.executable, str(script), str(self.out), str(self.stop_file), "60"],
+                                     env=env, stdout=subprocess.PIPE, text=True)
+        assert self.proc.stdout is not None and self.proc.stdout.readline().strip() == "ready"
+
+    def received(self) -> dict:
+        return json.loads(self.out.read_text()) if self.out.exists() else {"image": [], "info": [], "clock": []}
+
+    def wait_for(self, condition, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if condition(self.received()):
+                return True
+            time.sleep(0.1)
+        return False
+
+    def stop(self) -> dict:
+        self.stop_file.touch()
+        self.proc.wait(timeout=30)
+        return self.received()
 
 
-def replay_cmd(bag: Path, *args: str) -> list[str]:
-    return [sys.executable, "-m", "bags.replay", str(bag), "--delay", "1.0", *args]
+def looped(got: dict) -> bool:
+    stamps = [s for s, _ in got["image"]]
+    return any(b < a for a, b in zip(stamps, stamps[1:]))
+
+
+def replay_cmd(bag: Path, *args: str, delay: float = 1.0) -> list[str]:
+    return [sys.executable, "-m", "bags.replay", str(bag), "--delay", str(delay), *args]
 
 
 def rate_ratio(received: list[list[float]]) -> float:
@@ -101,12 +136,13 @@ def rate_ratio(received: list[list[float]]) -> float:
 
 def test_replay_timing_and_latched_tf_static(bag: Path, tmp_path: Path) -> None:
     env = ros_env()
-    probe, out = start_probe(tmp_path, env, duration=6.5)
-    replay = subprocess.run(replay_cmd(bag, "--clock"), env=env, cwd=REPO, capture_output=True, text=True,
+    probe = Probe(tmp_path, env)
+    # 3 s for discovery before the first (best-effort) image: on a loaded machine 1 s lost up to half of them
+    replay = subprocess.run(replay_cmd(bag, "--clock", delay=3.0), env=env, cwd=REPO, capture_output=True, text=True,
                             timeout=30)
     assert replay.returncode == 0, replay.stderr
-    probe.wait(timeout=30)
-    got = json.loads(out.read_text())
+    time.sleep(0.5)  # the last messages in flight
+    got = probe.stop()
     assert len(got["image"]) >= 20, "too few camera messages received"
     ratio = rate_ratio(got["image"])
     print(f"replay timing ratio at --rate 1: {ratio:.3f} over {len(got['image'])} images")
@@ -122,18 +158,18 @@ def test_replay_timing_and_latched_tf_static(bag: Path, tmp_path: Path) -> None:
 
 def test_replay_fast_loop_and_ctrl_c(bag: Path, tmp_path: Path) -> None:
     env = ros_env()
-    probe, out = start_probe(tmp_path, env, duration=8.5)
-    replay = subprocess.Popen(replay_cmd(bag, "--rate", "2", "--loop", "--topics", "/cam_front/image_raw/compressed"),
+    probe = Probe(tmp_path, env)
+    replay = subprocess.Popen(replay_cmd(bag, "--rate", "2", "--loop", "--topics", "/cam_front/image_raw/compressed",
+                                         delay=3.0),
                               env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    # 1 s delay + the replay's start-up (bag open, type checks: ~1-2 s on a loaded 2-core machine) + two passes of
-    # the 2 s bag at 2x, with room: a loop must have happened by then on any machine
-    time.sleep(7.0)
+    # a few messages of the second pass, then Ctrl-C mid-pass
+    probe.wait_for(lambda got: looped(got) and len(got["image"]) >= 3 + max(
+        i for i in range(1, len(got["image"])) if got["image"][i][0] < got["image"][i - 1][0]), 40.0)
     replay.send_signal(signal.SIGINT)
     _, err = replay.communicate(timeout=10)
     assert replay.returncode == 0, err
     assert "Traceback" not in err
-    probe.wait(timeout=30)
-    got = json.loads(out.read_text())
+    got = probe.stop()
     stamps = [s for s, _ in got["image"]]
     jumps = [i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]]
     assert jumps, "the loop did not start over"

@@ -104,7 +104,10 @@ def forecast_run():
     # float32 encoder: the same numbers on CPUs with and without AMX (measured margins are small, see below)
     node = NodeProcess(domain, ("-p", "horizons:=[3.0]", "-p", "network_runtime:=eager", "-p", "num_threads:=2",
                                 "-p", "encoder_precision:=float32", "-p", "publish_markers:=false",
-                                "-p", "publish_gaussians:=false"))
+                                "-p", "publish_gaussians:=false",
+                                # the queries below come after all five forecasts; on a loaded machine that can be
+                                # more than the default 5 s after the last input (staleness: test_ros_faults.py)
+                                "-p", "max_world_age:=120.0"))
     probe = GraphProbe(domain)
     try:
         probe.subscribe(PointCloud2, CLOUD)
