@@ -1,14 +1,17 @@
 """gem-bag-infer: run GEM over a bag offline (no DDS) and write its forecasts to an output bag.
 
 Reads the cameras (compressed or raw), camera_info, /tf_static and /odom of a converted bag and feeds the
-camera messages (header stamps) through the live node's input path (:class:`KeyframeFeed`: the node's
-:class:`gem_core.ingest.sync.CameraSynchroniser` and :class:`gem_core.ingest.sync.FrameHistory` with the node's default
-parameters, keyframes every ``frame_dt``, a time jump back resets the history), so frames are grouped and
-history frames picked exactly as ``gem_node`` does. On every keyframe once the history is full it runs GEM
-and writes, stamped at the observation (the newest camera stamp of the frame), frame base_link:
+camera and odometry messages (header stamps, in the bag's order) through the live node's ingestion policy
+(:class:`gem_core.ingest.feed.KeyframeFeed` with the node's default parameters: sync, nearest odometry,
+keyframes every ``frame_dt``, the odometry gate, time-jump and relocalisation resets), and runs GEM through
+the node's engine (:class:`gem_core.streaming.StreamingEngine`: the same image decoder, feature cache and
+model input), so the same frames give the same forecasts as ``gem_node``
+(tests/test_stream_identity.py). On every keyframe once the history is full it writes, stamped at the
+observation (the newest camera stamp of the frame), frame base_link:
   * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels at
     observation + t, in base_link *at the observation*, as gem_node's clouds);
-  * ``/gem/plan``: nav_msgs/Path of the planned waypoints (pose k stamped at observation + k·dt);
+  * ``/gem/plan``: nav_msgs/Path of the plan at t = 0, dt, ..., K·dt (x, y, yaw), every pose stamped at the
+    observation, as gem_node's ``~/plan``;
   * ``/gem/gaussians``: gem_msgs/GaussianWorld.
 When the bag holds ``/occ3d/ground_truth`` the forecasts at 0.5 ... 3 s are scored against the GT of
 the keyframes that follow (nearest stamp within 0.1 s) and gem-eval's tables are printed. Predicted
@@ -24,13 +27,11 @@ import argparse
 import contextlib
 import sys
 import warnings
-from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import yaml
@@ -43,29 +44,23 @@ from bags.bag_writer import AtomicBagWriter
 from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
                          ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
                          occupancy_topic, optical_frame_id, raw_image_topic)
-from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
+from gem_core.backbone import ENCODER_PRECISIONS
 from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
-from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.data.nuscenes import pose_matrix
 from gem_core.data.occ3d import Occ3DLocator, load_labels
-from gem_core.gaussians import GaussianWorld, SlicedGaussians
-from gem_core.heads import plan_pose_at
 from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.feed import FeedConfig, KeyframeFeed
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
-from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
+from gem_core.ingest.sync import NS
+from gem_core.ingest.tf_tree import StaticTransforms
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
-from gem_core.ingest.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
+from gem_core.streaming import SourceCamera, StreamingEngine
 
 EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
 GT_MATCH_NS = 100_000_000
 
-# gem_node's defaults (gem_ros/params.py, which needs rclpy; tests/test_bags_infer.py checks they agree)
-SYNC_TOLERANCE = 0.05       # s: the camera stamps of a synchronised frame span at most this
-HISTORY_LENGTH = 2.0        # s of frames kept
-HISTORY_TOLERANCE = 0.1     # s: a history frame may be this far from its ideal time
-ODOM_TOLERANCE = 0.25       # s: a frame needs an odometry sample this near
-TIME_JUMP_THRESHOLD = 1.0   # s: a stamp this far behind the newest one seen resets the history (a looped bag)
+ODOM_TOLERANCE = FeedConfig().odom_tolerance  # s: gem_node's default (a frame needs an odometry sample this near)
 ODOM_LIMITS = OdometryLimits()  # odom_max_position, odom_max_speed, odom_max_yaw_rate, odom_relocalise_after
 
 
@@ -79,10 +74,9 @@ class BagContext:
     """The small, non-image content of a bag, read in a first pass."""
 
     cam_to_ego: dict[str, np.ndarray]        # channel -> [4, 4] camera -> base_link
-    intrinsics: dict[str, np.ndarray]        # channel -> [3, 3] pixels (latest CameraInfo)
+    intrinsics: dict[str, SourceCamera]      # channel -> K [3, 3] pixels and (h, w) (latest CameraInfo)
     odom_stamps: np.ndarray                  # [P] int64 ns
     odom_poses: np.ndarray                   # [P, 4, 4] base_link -> odom
-    odom_twist: np.ndarray                   # [P, 6] (vx, vy, vz, wx, wy, wz) body frame
     gt: dict[int, tuple[np.ndarray, np.ndarray]]  # stamp ns -> (semantics [X, Y, Z] uint8, mask bool)
     odom_rejected: int = 0                   # implausible odometry samples dropped (plausible_odometry)
     relocalisations: tuple[int, ...] = ()    # stamps ns where a persisting jump was taken as a relocalisation
@@ -90,9 +84,6 @@ class BagContext:
     def pose_at(self, ns: int) -> np.ndarray:
         """[4, 4] base_link -> odom of the odometry sample nearest to ``ns``."""
         return self.odom_poses[self._nearest(ns)]
-
-    def twist_at(self, ns: int) -> np.ndarray:
-        return self.odom_twist[self._nearest(ns)]
 
     def pose_near(self, ns: int, tolerance_s: float = ODOM_TOLERANCE) -> np.ndarray | None:
         """The pose nearest to ``ns`` if an odometry sample lies within ``tolerance_s``, else None."""
@@ -164,8 +155,8 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
                                                                                for c in CAMERA_CHANNELS]
               if t in topics]
     static = StaticTransforms()
-    intrinsics: dict[str, np.ndarray] = {}
-    stamps, poses, twists, gt = [], [], [], {}
+    intrinsics: dict[str, SourceCamera] = {}
+    stamps, poses, gt = [], [], {}
     if not wanted:
         raise BagInputError(f"bag {bag} has none of {TF_STATIC_TOPIC}, {ODOM_TOPIC}, the CameraInfo topics")
     for conn, ts, raw in bag_messages(reader, wanted, bag):
@@ -177,13 +168,11 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
             t, q = m.odometry_pose(msg)
             stamps.append(m.stamp_to_ns(msg.header.stamp))
             poses.append(pose_matrix(t, q))
-            lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
-            twists.append([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z])
         elif conn.topic == OCC3D_GT_TOPIC:
             gt[m.stamp_to_ns(msg.header.stamp)] = dense_ground_truth(m.parse_pointcloud2(msg))
         else:
             channel = conn.topic.split("/")[1].upper()
-            intrinsics[channel] = m.camera_info_matrix(msg)
+            intrinsics[channel] = SourceCamera(m.camera_info_matrix(msg), (int(msg.height), int(msg.width)))
     # REP 103: base_link -> cam_x -> cam_x_optical_frame; bags of converter version 1 had the optical pose
     # directly under the body name
     cam_to_ego: dict[str, np.ndarray] = {}
@@ -203,11 +192,10 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
     if not stamps:
         raise BagInputError(f"bag has no {ODOM_TOPIC} messages (needed for the ego motion)")
     order = np.argsort(stamps, kind="stable")
-    stamps_sorted, poses_sorted, twists_sorted = np.asarray(stamps, np.int64)[order], np.stack(poses)[order], \
-        np.asarray(twists)[order]
-    keep, relocalisations = plausible_odometry(stamps_sorted, poses_sorted)  # as gem_node: no forecast from a jump
+    stamps_sorted, poses_sorted = np.asarray(stamps, np.int64)[order], np.stack(poses)[order]
+    keep, relocalisations = plausible_odometry(stamps_sorted, poses_sorted)  # the poses gem_node would use
     return BagContext({c: cam_to_ego[frame_id(c)] for c in CAMERA_CHANNELS}, intrinsics, stamps_sorted[keep],
-                      poses_sorted[keep], twists_sorted[keep], gt, int((~keep).sum()), relocalisations)
+                      poses_sorted[keep], gt, int((~keep).sum()), relocalisations)
 
 
 def image_topics(reader: AnyReader) -> dict[str, str]:
@@ -224,130 +212,18 @@ def image_topics(reader: AnyReader) -> dict[str, str]:
     return out
 
 
-# ------------------------------------------------------------------------------ synchronisation
-class KeyframeFeed:
-    """gem_node's input path without ROS (its ``keyframe`` trigger): camera message -> synchronised frame
-    -> keyframe -> history -> the T frames to infer on.
-
-    As in the node: a stamp more than ``time_jump_threshold`` behind the newest one seen (a looped bag)
-    resets the synchroniser and the history (counted as TIME_JUMP_BACK, ``resets``); other stamps that go
-    backwards, and frames without odometry, are rejected and counted in ``rejected`` (never raised).
-    A synchronised frame is a keyframe when it is at least ``frame_dt - sync_tolerance`` after the last
-    kept one; only keyframes enter the history, and each keyframe with a full history is returned once.
-
-    Args:
-        cfg: the model (``num_history``, ``frame_dt``).
-        num_cameras: cameras per frame, in the model's camera order.
-        pose_of: stamp ns -> [4, 4] base -> odom pose, or None when there is no odometry near it
-            (the frame is then rejected, NO_ODOMETRY); None = every frame is accepted.
-        relocalisations: stamps ns of odometry relocalisations (:func:`plausible_odometry`): a frame after one
-            restarts the history (counted in ``resets``), so that no forecast mixes poses across the jump.
-    """
-
-    def __init__(self, cfg: ModelConfig, num_cameras: int = len(CAMERA_CHANNELS),
-                 pose_of: Callable[[int], np.ndarray | None] | None = None, sync_tolerance: float = SYNC_TOLERANCE,
-                 history_length: float = HISTORY_LENGTH, history_tolerance: float = HISTORY_TOLERANCE,
-                 time_jump_threshold: float = TIME_JUMP_THRESHOLD, relocalisations: Sequence[int] = ()) -> None:
-        self.sync = CameraSynchroniser(num_cameras, sync_tolerance)
-        self.history = FrameHistory(history_length, cfg.frame_dt, cfg.num_history, history_tolerance)
-        self.pose_of = pose_of
-        self.keyframe_spacing_ns = (cfg.frame_dt - sync_tolerance) * NS
-        self.time_jump_ns = time_jump_threshold * NS
-        self.rejected: Counter[RejectReason] = Counter()
-        self.resets = 0
-        self.newest_seen_ns: int | None = None
-        self.last_kept_ns: int | None = None
-        self.last_inferred_ns: int | None = None
-        self.relocalisations = sorted(int(r) for r in relocalisations)
-
-    def _check_time(self, stamp_ns: int) -> None:
-        if self.newest_seen_ns is not None and stamp_ns < self.newest_seen_ns - self.time_jump_ns:
-            self.rejected[RejectReason.TIME_JUMP_BACK] += 1
-            self.resets += 1
-            self.sync.reset()
-            self.history.reset()
-            self.last_kept_ns = self.last_inferred_ns = None
-            self.newest_seen_ns = stamp_ns
-        elif self.newest_seen_ns is None or stamp_ns > self.newest_seen_ns:
-            self.newest_seen_ns = stamp_ns
-
-    def add(self, camera: int, stamp_ns: int, msg: Any) -> list[SyncedFrame] | None:
-        """Feed one camera message; returns the T history frames (oldest first) when it completes a keyframe
-        and the history is full, else None."""
-        self._check_time(stamp_ns)
-        try:
-            frame = self.sync.add(camera, stamp_ns, msg)
-        except InputRejected as exc:
-            self.rejected[exc.reason] += 1
-            return None
-        if frame is None:
-            return None
-        if self.pose_of is not None:
-            frame.pose = self.pose_of(frame.stamp_ns)
-            if frame.pose is None:
-                self.rejected[RejectReason.NO_ODOMETRY] += 1
-                return None
-        newest = self.history.newest
-        if newest is not None and any(newest.stamp_ns < r <= frame.stamp_ns for r in self.relocalisations):
-            self.resets += 1  # the odometry relocalised between the history and this frame
-            self.history.reset()
-            self.last_kept_ns = self.last_inferred_ns = None
-        if self.last_kept_ns is not None and frame.stamp_ns - self.last_kept_ns < self.keyframe_spacing_ns:
-            return None
-        try:
-            self.history.add(frame)
-        except InputRejected as exc:
-            self.rejected[exc.reason] += 1
-            return None
-        self.last_kept_ns = frame.stamp_ns
-        frames = self.history.select()
-        if frames is None or frames[-1].stamp_ns == self.last_inferred_ns:
-            return None
-        self.last_inferred_ns = frames[-1].stamp_ns
-        return frames
-
-
 # ---------------------------------------------------------------------------------- model input
-def history_input(frames: Sequence[SyncedFrame], ctx: BagContext, cfg: ModelConfig) -> Any:
-    """The GEMInput (B = 1) of T synchronised frames (oldest first); messages are image messages in
-    CAMERA_CHANNELS order."""
-    from gem_core.model import GEMInput
+def odometry_sample(msg: Any) -> tuple[int, np.ndarray]:
+    """(stamp ns, [4, 4] base_link -> odom) of a nav_msgs/Odometry.
 
-    image_cfg = ImageConfig(image_size=cfg.image_size)
-    now = frames[-1].stamp_ns
-    t_now_inv = np.linalg.inv(ctx.pose_at(now))
-    images, ks, cams, ego_to_current, times, history = [], [], [], [], [], []
-    for f in frames:
-        frame_imgs, frame_ks, frame_cams = [], [], []
-        for ch, msg in zip(CAMERA_CHANNELS, f.messages, strict=True):
-            bgr = m.image_to_bgr(msg)
-            tf = resize_crop_for(bgr.shape[:2], image_cfg)
-            sh, sw = tf.scaled_size
-            bgr = cv2.resize(bgr, (sw, sh), interpolation=cv2.INTER_AREA if sh < bgr.shape[0] else cv2.INTER_LINEAR)
-            oh, ow = tf.out_size
-            rgb = cv2.cvtColor(bgr[tf.top:tf.top + oh, tf.left:tf.left + ow], cv2.COLOR_BGR2RGB)
-            frame_imgs.append(rgb.transpose(2, 0, 1).astype(np.float32) / 255.0)
-            frame_ks.append(tf.adjust_intrinsics(ctx.intrinsics[ch]))
-            frame_cams.append(ctx.cam_to_ego[ch])
-        images.append(frame_imgs)
-        ks.append(frame_ks)
-        cams.append(frame_cams)
-        rel = t_now_inv @ ctx.pose_at(f.stamp_ns)
-        ego_to_current.append(rel)
-        times.append((f.stamp_ns - now) * 1e-9)
-        history.append([rel[0, 3], rel[1, 3], np.arctan2(rel[1, 0], rel[0, 0])])
-    twist_now = ctx.twist_at(now)
-    dt = cfg.frame_dt
-    twist_prev = ctx.twist_at(now - int(dt * 1e9))
-    accel = (twist_now[:2] - twist_prev[:2]) / dt
-    ego_state = [twist_now[0], twist_now[1], accel[0], accel[1], twist_now[5]]
-
-    def tensor(x: Any) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(x), dtype=torch.float32)[None]
-
-    return GEMInput(images=tensor(images), intrinsics=tensor(ks), cam_to_ego=tensor(cams),
-                    ego_to_current=tensor(ego_to_current), frame_times=tensor(times), ego_state=tensor(ego_state),
-                    ego_history=tensor(history))
+    Raises:
+        InputRejected: ODOM_NON_FINITE for NaN/inf or a zero-length orientation (as gem_node).
+    """
+    t, q = m.odometry_pose(msg)
+    values = np.concatenate([t, q])
+    if not np.isfinite(values).all() or not np.linalg.norm(q) > 1e-9:
+        raise InputRejected(RejectReason.ODOM_NON_FINITE, f"odometry pose has unusable values {values.tolist()}")
+    return m.stamp_to_ns(msg.header.stamp), pose_matrix(t, q)
 
 
 def world_arrays(world: Any) -> dict[str, np.ndarray]:
@@ -418,38 +294,27 @@ def occ3d_ground_truth(occ3d: Occ3DLocator, scene: str, grid: GridConfig = OCC3D
     return out
 
 
-def observation_frame_slices(world: Any, cfg: ModelConfig) -> bool:
-    """Whether ``world`` can be sliced straight into the ego frame at the observation (decoupled velocities)."""
-    return isinstance(world, GaussianWorld) and cfg.velocity_mode == "decoupled"
+def feed_config(cfg: ModelConfig) -> FeedConfig:
+    """gem_node's ingestion parameters (its defaults) for a model: keyframes every ``frame_dt``."""
+    return FeedConfig(num_cameras=len(CAMERA_CHANNELS), frame_dt=cfg.frame_dt, num_history=cfg.num_history,
+                      keyframe_period=cfg.frame_dt, odom_limits=ODOM_LIMITS)
 
 
-def slice_for_output(world: Any, cfg: ModelConfig, horizons: Sequence[float], eval_times: Sequence[float],
-                     device: str) -> SlicedGaussians:
-    """One SlicedGaussians for one splat call: first the written horizons in the ego frame at the observation
-    (what the clouds' header, base_link at the observation stamp, says; ``slice_at(t, frame_time=0.0)``, or in
-    the ego frame at t when the world has no ego-induced velocity, moved afterwards by the plan), then the
-    scored times in the ego frame at each time (where Occ3D's ground truth lives)."""
-    written = torch.tensor([list(horizons)], dtype=torch.float32, device=device)
-    scored = torch.tensor([list(eval_times)], dtype=torch.float32, device=device)
-    out = world.slice_at(written, frame_time=0.0) if observation_frame_slices(world, cfg) else world.slice_at(written)
-    ego = world.slice_at(scored)
-    return SlicedGaussians(means=torch.cat([out.means, ego.means], dim=1), covariances=out.covariances,
-                           opacity=torch.cat([out.opacity, ego.opacity], dim=1), class_probs=out.class_probs,
-                           times=torch.cat([out.times, ego.times], dim=1))
-
-
-def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelConfig, opts: InferOptions,
+def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: InferOptions,
                   overwrite: bool = False, occ3d: Occ3DLocator | None = None
                   ) -> tuple[Path, int, dict[str, Any] | None]:
     """Run GEM over ``bag``, write ``out_dir/<bag name>_gem``; returns (path, inferences, eval report dict).
+
+    The camera and /odom messages go through :class:`gem_core.ingest.feed.KeyframeFeed` in the bag's order,
+    each keyframe is decoded by the engine before it enters the history (a bad image is counted and the
+    frame skipped, as in gem_node), and each new history is forecast by ``engine``.
 
     ``occ3d``: score against this Occ3D folder's labels of the bag's scene instead of the bag's
     ``/occ3d/ground_truth`` topic.
     """
     from gem_core.evaluate import EvalReport
-    from gem_core.splat import splat_sparse
 
-    grid = OCC3D_GRID
+    cfg = engine.cfg
     occ_metrics = OccupancyMetrics(EVAL_STEPS)
     plan_metrics = PlanningMetrics(cfg.num_waypoints)
     scored = 0
@@ -461,10 +326,10 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
             ctx.gt = occ3d_ground_truth(occ3d, bag_scene_name(bag))
         cams = image_topics(reader)
         camera_index = {topic: CAMERA_CHANNELS.index(ch) for topic, ch in cams.items()}
-        feed = KeyframeFeed(cfg, len(CAMERA_CHANNELS), pose_of=ctx.pose_near, relocalisations=ctx.relocalisations)
-        if ctx.odom_rejected:
-            feed.rejected[RejectReason.ODOM_IMPLAUSIBLE] = ctx.odom_rejected
-        conns = [c for c in reader.connections if c.topic in cams]
+        cameras = [ctx.intrinsics[ch] for ch in CAMERA_CHANNELS]
+        cam_to_ego = np.stack([ctx.cam_to_ego[ch] for ch in CAMERA_CHANNELS])
+        feed = KeyframeFeed(feed_config(cfg))
+        conns = [c for c in reader.connections if c.topic in cams or c.topic == ODOM_TOPIC]
         eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
         with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
             writer.set_custom_data("gem.source_bag", str(bag))
@@ -472,53 +337,53 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
             for conn, _, raw in tqdm(bag_messages(reader, conns, bag), total=total, unit="msg",
                                       disable=not opts.progress, desc=bag.name):
                 msg = deserialize(reader, raw, conn.msgtype, bag)
-                frames = feed.add(camera_index[conn.topic], m.stamp_to_ns(msg.header.stamp), msg)
-                if frames is None:
-                    continue
-                now = frames[-1].stamp_ns
-                inp = history_input(frames, ctx, cfg).to(opts.device)
-                with torch.no_grad():
-                    out = model(inp)
-                    sliced = slice_for_output(out.world, cfg, opts.horizons, eval_times, opts.device)
-                    sparse = splat_sparse(sliced, grid, min_probability=opts.min_probability)
-                t_idx = sparse.indices[:, 1].cpu().numpy()
-                centres = sparse.centres.cpu().numpy()
-                labels = sparse.labels.cpu().numpy()
-                prob = sparse.probability.cpu().numpy()
-                for h, horizon in enumerate(opts.horizons):
-                    sel = t_idx == h
-                    xyz = centres[sel]
-                    if not observation_frame_slices(out.world, cfg):  # ego at t -> ego at the observation
-                        pose = plan_pose_at(out.waypoints, float(horizon), dt=cfg.frame_dt)[0].tolist()
-                        xyz = transform_points(planar_pose_matrix(*pose), xyz)
-                    pts = m.occupancy_points(xyz, labels[sel], probability=prob[sel])
-                    writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
-                waypoints = out.waypoints[0].detach().cpu().numpy()
-                dt_ns = int(round(cfg.frame_dt * 1e9))
-                writer.write(GEM_PLAN_TOPIC, now, m.path(now, BASE_FRAME, waypoints,
-                                                         stamps_ns=[now + (k + 1) * dt_ns for k in range(len(waypoints))]))
-                writer.write(GEM_GAUSSIANS_TOPIC, now, m.gaussian_world(now, BASE_FRAME, world_arrays(out.world),
-                                                                        cfg.horizon, CLASS_NAMES))
-                gts = future_ground_truth(ctx, now, cfg.frame_dt)
-                if any(g is not None for g in gts):
-                    scored += 1
-                    idx = sparse.indices.cpu().numpy()
-                    for k, g in enumerate(gts):
-                        if g is None:
-                            continue
-                        pred = np.full(grid.shape, FREE, np.int64)
-                        sel = t_idx == len(opts.horizons) + k
-                        pred[idx[sel, 2], idx[sel, 3], idx[sel, 4]] = labels[sel]
-                        occ_metrics.update(torch.from_numpy(pred), torch.from_numpy(g[0].astype(np.int64)),
-                                           torch.from_numpy(g[1]), step=k)
-                    inv_now = np.linalg.inv(ctx.pose_at(now))
-                    gt_wp = np.array([(inv_now @ ctx.pose_at(now + (k + 1) * dt_ns))[:2, 3]
-                                      for k in range(cfg.num_waypoints)])
-                    valid = torch.tensor([[now + (k + 1) * dt_ns <= ctx.odom_stamps[-1]
-                                           for k in range(cfg.num_waypoints)]])
-                    plan_metrics.update(out.waypoints[:, :, :2].cpu().double(), torch.from_numpy(gt_wp)[None],
-                                        valid=valid)
-                count += 1
+                if conn.topic == ODOM_TOPIC:
+                    try:
+                        posed = feed.add_odometry(*odometry_sample(msg))
+                    except InputRejected as exc:
+                        feed.reject(exc)
+                        continue
+                else:
+                    posed = feed.add_image(camera_index[conn.topic], m.stamp_to_ns(msg.header.stamp), msg).posed
+                for frame in posed:  # as gem_node's GemNode._keep
+                    if not feed.wants(frame):
+                        continue
+                    try:
+                        engine.decode(frame, cameras, m.network_image)
+                    except InputRejected as exc:
+                        feed.reject(exc)
+                        continue
+                    frames = feed.next_history() if feed.keep(frame) else None
+                    if frames is None:
+                        continue
+                    forecast = engine.forecast(frames, cam_to_ego)
+                    now = forecast.observation_ns
+                    voxels = engine.occupancy(forecast, opts.horizons, opts.min_probability)
+                    for horizon, vox in zip(opts.horizons, voxels):
+                        pts = m.occupancy_points(vox.centres, vox.labels, probability=vox.probability)
+                        writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
+                    writer.write(GEM_PLAN_TOPIC, now, plan_message(now, engine.plan_poses(forecast)))
+                    writer.write(GEM_GAUSSIANS_TOPIC, now, m.gaussian_world(now, BASE_FRAME, world_arrays(forecast.world),
+                                                                            cfg.horizon, CLASS_NAMES))
+                    gts = future_ground_truth(ctx, now, cfg.frame_dt)
+                    if any(g is not None for g in gts):
+                        scored += 1
+                        pred = engine.dense_labels(forecast, eval_times, opts.min_probability)
+                        for k, g in enumerate(gts):
+                            if g is not None:
+                                occ_metrics.update(torch.from_numpy(pred[k]), torch.from_numpy(g[0].astype(np.int64)),
+                                                   torch.from_numpy(g[1]), step=k)
+                        dt_ns = int(round(cfg.frame_dt * NS))
+                        inv_now = np.linalg.inv(ctx.pose_at(now))
+                        gt_wp = np.array([(inv_now @ ctx.pose_at(now + (k + 1) * dt_ns))[:2, 3]
+                                          for k in range(cfg.num_waypoints)])
+                        valid = torch.tensor([[now + (k + 1) * dt_ns <= ctx.odom_stamps[-1]
+                                               for k in range(cfg.num_waypoints)]])
+                        plan_metrics.update(forecast.waypoints[:, :, :2].cpu().double(), torch.from_numpy(gt_wp)[None],
+                                            valid=valid)
+                    count += 1
+                    if opts.max_inferences and count >= opts.max_inferences:
+                        break
                 if opts.max_inferences and count >= opts.max_inferences:
                     break
     if feed.rejected:
@@ -529,6 +394,16 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
     if scored:
         report = EvalReport(occ_metrics, plan_metrics, scored, True, "GEM (bag)").to_dict()
     return out_dir / f"{bag.name}_gem", count, report
+
+
+def plan_message(now_ns: int, poses: np.ndarray) -> Any:
+    """nav_msgs/Path of the plan as gem_node publishes it: poses [K + 1, 3] (x, y, yaw) at t = 0, dt, ..., K·dt
+    (:func:`gem_core.streaming.plan_poses`), every pose stamped at the observation, frame base_link."""
+    poses = np.asarray(poses, dtype=np.float64)
+    positions = np.column_stack([poses[:, :2], np.zeros(len(poses))])
+    half = poses[:, 2] / 2
+    q_wxyz = np.column_stack([np.cos(half), np.zeros(len(poses)), np.zeros(len(poses)), np.sin(half)])
+    return m.path(now_ns, BASE_FRAME, positions, q_wxyz)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -564,22 +439,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"gem-bag-infer: error: {args.bag} is not a rosbag2 folder (no metadata.yaml)", file=sys.stderr)
         return 1
     try:
-        if args.checkpoint is not None:
-            from gem_core.checkpoint import load_model
-
-            model, cfg = load_model(args.checkpoint, expected_cfg=cfg, device=args.device)
-        else:
-            from gem_core.model import GEM
-
+        if args.checkpoint is None:
             warnings.warn("no --checkpoint: running a randomly initialised GEM (the forecasts are meaningless)",
                           stacklevel=1)
-            torch.manual_seed(0)
-            model = GEM(cfg).to(args.device).eval()
-        model.encoder.set_inference_dtype(encoder_inference_dtype(args.encoder_precision, args.device))
+        engine = StreamingEngine.load(cfg, str(args.checkpoint or ""), args.device, args.encoder_precision,
+                                      grid=OCC3D_GRID)
         opts = InferOptions(tuple(args.horizons), args.min_probability, args.device, args.max_inferences,
                             not args.quiet)
         occ3d = Occ3DLocator(args.occ3d_root) if args.occ3d_root is not None else None
-        path, count, report = run_inference(args.bag, args.out, model, cfg, opts, args.overwrite, occ3d)
+        path, count, report = run_inference(args.bag, args.out, engine, opts, args.overwrite, occ3d)
     except (BagInputError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"gem-bag-infer: error: {exc}", file=sys.stderr)
         return 1

@@ -15,7 +15,9 @@ import cv2
 import numpy as np
 
 from bags.typestore import bag_typestore
+from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, raw_network_image
 from gem_core.data.nuscenes import pose_matrix
+from gem_core.ingest.errors import InputRejected, RejectReason
 
 # sensor_msgs/PointField datatypes <-> numpy dtypes (little endian).
 _POINTFIELD_DTYPES: dict[int, np.dtype] = {
@@ -102,6 +104,30 @@ def image_to_bgr(msg: Any) -> np.ndarray:
     if enc == "mono8":
         return np.repeat(img, 3, axis=2)
     return np.ascontiguousarray(img)
+
+
+def network_image(msg: Any, src_size: tuple[int, int], cfg: ImageConfig) -> tuple[np.ndarray, ResizeCrop]:
+    """A CompressedImage or Image (rosbags) decoded, resized and cropped to the network input by
+    :mod:`gem_core.data.images` (the decoder gem_node uses: the same pixels for the same message).
+
+    Args:
+        msg: sensor_msgs/CompressedImage (JPEG/PNG) or sensor_msgs/Image (``RAW_ENCODINGS``).
+        src_size: (h, w) pixels the camera's CameraInfo announces.
+        cfg: network image size and crop.
+
+    Returns:
+        (RGB [H, W, 3] uint8, the transform applied).
+
+    Raises:
+        InputRejected: BAD_ENCODING, UNDECODABLE_IMAGE, BAD_SIZE.
+    """
+    if msg.__msgtype__ == "sensor_msgs/msg/CompressedImage":
+        fmt = str(msg.format).lower()
+        if fmt and not any(tag in fmt for tag in ("jpeg", "jpg", "png")):
+            raise InputRejected(RejectReason.BAD_ENCODING, f"CompressedImage format {msg.format!r} is not jpeg or png")
+        return decode_network_image(np.asarray(msg.data, dtype=np.uint8), src_size, cfg)
+    return raw_network_image(np.asarray(msg.data, dtype=np.uint8), msg.height, msg.width, msg.step, msg.encoding,
+                             src_size, cfg)
 
 
 def camera_info(ns: int, frame: str, k: np.ndarray, width: int, height: int) -> Any:
@@ -369,7 +395,7 @@ def parse_gaussian_world(msg: Any) -> dict[str, np.ndarray]:
 
 __all__ = [
     "serialize", "deserialize", "stamp", "stamp_to_ns", "header", "clock", "compressed_image", "image_bgr8",
-    "image_to_bgr", "camera_info", "camera_info_matrix", "quaternion_wxyz", "transform_stamped", "tf_message",
+    "image_to_bgr", "network_image", "camera_info", "camera_info_matrix", "quaternion_wxyz", "transform_stamped", "tf_message",
     "transform_to_matrix", "odometry", "odometry_pose", "path", "path_positions", "pointcloud2",
     "parse_pointcloud2", "LIDAR_POINT_DTYPE", "OCC3D_GT_DTYPE", "OCCUPANCY_DTYPE", "lidar_points",
     "occupancy_points", "gaussian_world", "parse_gaussian_world", "GAUSSIAN_ARRAY_WIDTHS",

@@ -1,6 +1,6 @@
 """Messages <-> numpy arrays / tensors at the ROS boundary.
 
-Inputs: CompressedImage / Image -> resized RGB uint8 (OpenCV), CameraInfo -> K, Odometry -> pose,
+Inputs: CompressedImage / Image -> resized RGB uint8 (gem_core.data.images: the one decoder), CameraInfo -> K, Odometry -> pose,
 TransformStamped / parameter lists -> camera extrinsics. Outputs: occupancy PointCloud2 (x, y, z float32,
 label uint8, probability float32), nav_msgs/Path, gem_msgs/GaussianWorld, visualization_msgs/MarkerArray.
 
@@ -14,7 +14,6 @@ from __future__ import annotations
 import array
 import math
 
-import cv2
 import numpy as np
 import torch
 from builtin_interfaces.msg import Time
@@ -25,7 +24,7 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from gem_core.classes import CLASS_COLORS, CLASS_NAMES, FREE
-from gem_core.data.images import ImageConfig, ResizeCrop, resize_crop_for
+from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, raw_network_image
 from gem_core.gaussians import GaussianWorld
 from gem_core.ingest.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_core.ingest.errors
 
@@ -45,28 +44,10 @@ def ns_to_stamp(ns: int) -> Time:
 
 # --- images ----------------------------------------------------------------------------------------
 
-_RAW_ENCODINGS: dict[str, tuple[int, int | None]] = {  # encoding: (channels, cv2 conversion to RGB)
-    "rgb8": (3, None), "bgr8": (3, cv2.COLOR_BGR2RGB), "rgba8": (4, cv2.COLOR_RGBA2RGB),
-    "bgra8": (4, cv2.COLOR_BGRA2RGB), "mono8": (1, cv2.COLOR_GRAY2RGB),
-}
-
-
-def _resize_crop(bgr_or_rgb: np.ndarray, tf: ResizeCrop, factor: int = 1) -> np.ndarray:
-    """Scale to ``tf.scaled_size`` (the image may be pre-reduced by ``factor``) and crop to ``tf.out_size``."""
-    sh, sw = tf.scaled_size
-    dh, dw = bgr_or_rgb.shape[:2]
-    if (dh, dw) != (sh, sw):
-        interp = cv2.INTER_AREA if sh < dh else cv2.INTER_LINEAR
-        bgr_or_rgb = cv2.resize(bgr_or_rgb, (sw, sh), interpolation=interp)
-    out_h, out_w = tf.out_size
-    return bgr_or_rgb[tf.top:tf.top + out_h, tf.left:tf.left + out_w]
-
-
 def decode_compressed_image(msg: CompressedImage, src_size: tuple[int, int], cfg: ImageConfig
                             ) -> tuple[np.ndarray, ResizeCrop]:
-    """Decode a JPEG/PNG CompressedImage, resize and crop it to the network input.
-
-    Decodes at 1/2, 1/4 or 1/8 size directly when that still covers the target (as gem_core's loader).
+    """A JPEG/PNG CompressedImage decoded, resized and cropped to the network input
+    (:func:`gem_core.data.images.decode_network_image` on the message's bytes).
 
     Args:
         msg: the image message.
@@ -82,46 +63,23 @@ def decode_compressed_image(msg: CompressedImage, src_size: tuple[int, int], cfg
     fmt = msg.format.lower()
     if fmt and not any(tag in fmt for tag in ("jpeg", "jpg", "png")):
         raise InputRejected(RejectReason.BAD_ENCODING, f"CompressedImage format {msg.format!r} is not jpeg or png")
-    raw = np.frombuffer(bytes(msg.data), dtype=np.uint8) if len(msg.data) else np.zeros(0, np.uint8)
-    tf = resize_crop_for(src_size, cfg)
-    mode, factor = cv2.IMREAD_COLOR, 1
-    for f, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
-        if tf.scale * f <= 1.0:
-            mode, factor = flag, f
-            break
-    bgr = cv2.imdecode(raw, mode) if raw.size else None
-    if bgr is None:
-        raise InputRejected(RejectReason.UNDECODABLE_IMAGE, f"{len(msg.data)} bytes of {msg.format!r} do not decode")
-    h, w = src_size
-    dh, dw = bgr.shape[:2]
-    if abs(dh * factor - h) >= factor or abs(dw * factor - w) >= factor:
-        raise InputRejected(RejectReason.BAD_SIZE,
-                            f"image is {dw * factor}x{dh * factor} but its CameraInfo says {w}x{h}")
-    return cv2.cvtColor(_resize_crop(bgr, tf, factor), cv2.COLOR_BGR2RGB), tf
+    raw = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    try:
+        return decode_network_image(raw, src_size, cfg)
+    except InputRejected as exc:
+        if exc.reason is RejectReason.UNDECODABLE_IMAGE:
+            raise InputRejected(exc.reason, f"{len(msg.data)} bytes of {msg.format!r} do not decode") from None
+        raise
 
 
 def decode_raw_image(msg: Image, src_size: tuple[int, int], cfg: ImageConfig) -> tuple[np.ndarray, ResizeCrop]:
-    """A sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8) resized and cropped to the network input.
+    """A sensor_msgs/Image (:data:`gem_core.data.images.RAW_ENCODINGS`) resized and cropped to the network input
+    (:func:`gem_core.data.images.raw_network_image`).
 
     Returns / raises as :func:`decode_compressed_image` (BAD_ENCODING for other encodings, BAD_SIZE when
     the buffer or the size disagree with the header or the CameraInfo).
     """
-    if msg.encoding not in _RAW_ENCODINGS:
-        raise InputRejected(RejectReason.BAD_ENCODING,
-                            f"Image encoding {msg.encoding!r} is not one of {', '.join(_RAW_ENCODINGS)}")
-    channels, conversion = _RAW_ENCODINGS[msg.encoding]
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    if (h, w) != tuple(src_size):
-        raise InputRejected(RejectReason.BAD_SIZE, f"image is {w}x{h} but its CameraInfo says {src_size[1]}x{src_size[0]}")
-    if h == 0 or w == 0 or step < w * channels or len(msg.data) < step * h:
-        raise InputRejected(RejectReason.BAD_SIZE, f"Image {w}x{h} {msg.encoding} step {step} holds "
-                                                   f"{len(msg.data)} bytes (needs {max(step, w * channels) * h})")
-    buf = np.frombuffer(bytes(msg.data), dtype=np.uint8)[: step * h].reshape(h, step)[:, : w * channels]
-    img = np.ascontiguousarray(buf.reshape(h, w, channels))
-    if conversion is not None:
-        img = cv2.cvtColor(img, conversion)
-    tf = resize_crop_for(src_size, cfg)
-    return np.ascontiguousarray(_resize_crop(img, tf)), tf
+    return raw_network_image(bytes(msg.data), msg.height, msg.width, msg.step, msg.encoding, src_size, cfg)
 
 
 def camera_info_to_k(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, int]]:
@@ -135,11 +93,6 @@ def camera_info_to_k(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, int]]:
         raise InputRejected(RejectReason.BAD_CAMERA_INFO,
                             f"CameraInfo {msg.width}x{msg.height} with K {k.ravel().tolist()} is unusable")
     return k, (int(msg.height), int(msg.width))
-
-
-def image_to_tensor(rgb: np.ndarray) -> torch.Tensor:
-    """RGB uint8 [H, W, 3] -> float32 [3, H, W] in [0, 1] (what gem_core's models take)."""
-    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0)
 
 
 # --- poses -----------------------------------------------------------------------------------------
@@ -344,7 +297,7 @@ def gaussian_markers(header: Header, world: GaussianWorld, max_markers: int, min
 
 __all__ = [
     "RejectReason", "InputRejected", "stamp_to_ns", "ns_to_stamp", "decode_compressed_image", "decode_raw_image",
-    "camera_info_to_k", "image_to_tensor", "pose_matrix", "odometry_to_pose", "transform_to_matrix",
+    "camera_info_to_k", "pose_matrix", "odometry_to_pose", "transform_to_matrix",
     "extrinsics_from_list", "OCCUPANCY_FIELDS", "occupancy_cloud", "read_occupancy_cloud", "pose_stamped",
     "plan_path", "gaussian_world_msg", "gaussian_markers",
 ]

@@ -1,5 +1,6 @@
-"""gem-bag-infer over a converted fixture bag, and its input path: the live node's gem_core.ingest.sync
-synchroniser and history (ROS-free), fed as gem_node feeds them (bags.infer.KeyframeFeed)."""
+"""gem-bag-infer over a converted fixture bag, and its input path: the live node's ingestion policy
+(gem_core.ingest.feed.KeyframeFeed: synchroniser, odometry, keyframes, history; ROS-free), fed as gem_node
+feeds it."""
 
 from __future__ import annotations
 
@@ -14,12 +15,12 @@ from rosbags.highlevel import AnyReader
 from bags import infer
 from bags import messages as m
 from bags.convert_nuscenes import main as convert_main
-from bags.infer import KeyframeFeed
 from bags.infer import main as infer_main
 from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, occupancy_topic
 from bags.typestore import bag_typestore
 from gem_core.config import SMALL
 from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.feed import FeedConfig, KeyframeFeed
 from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
@@ -61,21 +62,41 @@ def test_history_selects_frames_half_a_second_apart() -> None:
     assert exc.value.reason is RejectReason.OUT_OF_ORDER
 
 
-def _feed_12hz(feed: KeyframeFeed, start_s: float, seconds: float, num_cameras: int = 1
-               ) -> list[tuple[float, list[SyncedFrame]]]:
-    """Feed 12 Hz camera messages (camera k 5 ms after camera 0); returns (time s, frames) per inference."""
+def _feed(num_cameras: int) -> KeyframeFeed:
+    return KeyframeFeed(FeedConfig(num_cameras=num_cameras, frame_dt=SMALL.frame_dt, num_history=SMALL.num_history,
+                                   keyframe_period=SMALL.frame_dt))
+
+
+def _offer(feed: KeyframeFeed, posed: list[SyncedFrame]) -> list[list[SyncedFrame]]:
+    """The node's (and gem-bag-infer's) keep step for posed frames: keyframes into the history; the new histories."""
+    out = []
+    for frame in posed:
+        if feed.wants(frame) and feed.keep(frame):
+            frames = feed.next_history()
+            if frames is not None:
+                out.append(frames)
+    return out
+
+
+def _feed_12hz(feed: KeyframeFeed, start_s: float, seconds: float, num_cameras: int = 1,
+               odometry: bool | None = True) -> list[tuple[float, list[SyncedFrame]]]:
+    """Feed 12 Hz camera messages (camera k 5 ms after camera 0) and, before each camera frame, an odometry
+    sample at its stamp (``odometry`` may be a predicate of the time, s); returns (time s, frames) per new
+    history."""
     out = []
     for i in range(int(round(seconds * 12))):
         t = start_s + i / 12
+        if odometry is True or (callable(odometry) and odometry(t)):
+            for frames in _offer(feed, feed.add_odometry(int(round(t * NS)) + (num_cameras - 1) * 5 * MS, np.eye(4))):
+                out.append((t, frames))
         for k in range(num_cameras):
-            frames = feed.add(k, int(round(t * NS)) + k * 5 * MS, f"{k}@{t:.3f}")
-            if frames is not None:
+            for frames in _offer(feed, feed.add_image(k, int(round(t * NS)) + k * 5 * MS, f"{k}@{t:.3f}").posed):
                 out.append((t, frames))
     return out
 
 
 def test_feed_infers_on_keyframes_every_frame_dt_once_the_history_is_full() -> None:
-    feed = KeyframeFeed(SMALL, num_cameras=6)
+    feed = _feed(6)
     runs = _feed_12hz(feed, 10.0, 4.0, num_cameras=6)
     times = np.array([t for t, _ in runs])
     np.testing.assert_allclose(times, 10.0 + 2.0 + 0.5 * np.arange(len(times)), atol=1e-6)  # 2 s of history first
@@ -90,10 +111,11 @@ def test_feed_infers_on_keyframes_every_frame_dt_once_the_history_is_full() -> N
 
 
 def test_feed_resets_on_a_looped_bag_and_counts_out_of_order_stamps() -> None:
-    feed = KeyframeFeed(SMALL, num_cameras=1)
+    feed = _feed(1)
     assert len(_feed_12hz(feed, 10.0, 3.0)) == 2
-    assert feed.add(0, int(12.5 * NS), "late") is None  # 0.42 s back: out of order, counted, no reset
+    assert feed.add_image(0, int(12.5 * NS), "late").posed == []  # 0.42 s back: out of order, counted, no reset
     assert feed.rejected == {RejectReason.OUT_OF_ORDER: 1} and feed.resets == 0
+    assert feed.rejected_by_camera == {(0, RejectReason.OUT_OF_ORDER): 1}  # the rejection names its camera
     runs = _feed_12hz(feed, 10.0, 3.0)  # the bag loops: time jumps back 2.9 s
     assert feed.resets == 1 and feed.rejected[RejectReason.TIME_JUMP_BACK] == 1
     assert [round(t, 3) for t, _ in runs] == [12.0, 12.5]  # a fresh 2 s of history before inferring again
@@ -102,10 +124,11 @@ def test_feed_resets_on_a_looped_bag_and_counts_out_of_order_stamps() -> None:
 
 
 def test_feed_rejects_frames_without_odometry() -> None:
-    feed = KeyframeFeed(SMALL, num_cameras=1, pose_of=lambda ns: np.eye(4) if ns >= 11 * NS else None)
-    runs = _feed_12hz(feed, 10.0, 4.0)
-    assert feed.rejected[RejectReason.NO_ODOMETRY] == 12  # the first second of frames
-    assert [round(t, 3) for t, _ in runs] == [13.0, 13.5]
+    feed = _feed(1)
+    # odometry only from 11 s on: the frames of the first second find no pose within odom_tolerance (0.25 s)
+    runs = _feed_12hz(feed, 10.0, 4.0, odometry=lambda t: t >= 11.0)
+    assert feed.rejected[RejectReason.NO_ODOMETRY] == 9  # 10.0 ... 10.67 s (10.75 s on have 11.0 s within 0.25 s)
+    assert [round(t, 3) for t, _ in runs] == [12.75, 13.25, 13.75]
     assert all(f.pose is not None for _, frames in runs for f in frames)
 
 
@@ -113,17 +136,17 @@ def test_feed_defaults_are_the_nodes() -> None:
     pytest.importorskip("rclpy")
     from gem_ros.params import PARAMETERS
 
-    for name, value in [("sync_tolerance", infer.SYNC_TOLERANCE), ("history_length", infer.HISTORY_LENGTH),
-                        ("history_tolerance", infer.HISTORY_TOLERANCE), ("odom_tolerance", infer.ODOM_TOLERANCE),
-                        ("time_jump_threshold", infer.TIME_JUMP_THRESHOLD),
-                        ("keyframe_rate", 1 / SMALL.frame_dt)]:
-        assert PARAMETERS[name][0] == value, name
-    assert PARAMETERS["inference_trigger"][0] == "keyframe"
+    defaults = FeedConfig()
+    for name in ("sync_tolerance", "history_length", "history_tolerance", "odom_tolerance", "time_jump_threshold"):
+        assert PARAMETERS[name][0] == getattr(defaults, name), name
+    assert PARAMETERS["keyframe_rate"][0] == 1 / defaults.keyframe_period == 1 / SMALL.frame_dt
+    assert PARAMETERS["inference_trigger"][0] == "keyframe" and defaults.keyframes_only
+    assert infer.feed_config(SMALL) == FeedConfig()  # gem-bag-infer runs the node's defaults
 
 
 def test_bag_infer_needs_no_rclpy() -> None:
     code = ("import sys; sys.modules['rclpy'] = None; sys.modules['sensor_msgs'] = None; "
-            "import bags.infer, gem_core.ingest.sync")
+            "import bags.infer, gem_core.ingest.feed, gem_core.streaming")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
 
 
@@ -158,8 +181,11 @@ def test_bag_infer_writes_forecasts_and_scores(bag: Path, tmp_path: Path, capsys
     assert pts.dtype.names == ("x", "y", "z", "label", "probability")
     assert len(pts) > 0 and (pts["label"] < 17).all() and ((pts["probability"] >= 0) & (pts["probability"] <= 1)).all()
     _, plan = msgs[GEM_PLAN_TOPIC][0]
-    assert len(plan.poses) == SMALL.num_waypoints
-    assert m.stamp_to_ns(plan.poses[0].header.stamp) == ts + int(SMALL.frame_dt * 1e9)
+    assert len(plan.poses) == SMALL.num_waypoints + 1  # t = 0, dt, ..., K·dt, as gem_node's ~/plan
+    assert all(m.stamp_to_ns(p.header.stamp) == ts for p in plan.poses)  # every pose at the observation
+    assert m.path_positions(plan)[0].tolist() == [0.0, 0.0, 0.0]
+    yaw = [2 * np.arctan2(p.pose.orientation.z, p.pose.orientation.w) for p in plan.poses]
+    assert np.isfinite(yaw).all()
     _, world = msgs[GEM_GAUSSIANS_TOPIC][0]
     arrays = m.parse_gaussian_world(world)
     assert world.num_gaussians == SMALL.num_gaussians and arrays["means"].shape == (SMALL.num_gaussians, 3)
@@ -172,21 +198,25 @@ def test_bag_infer_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture) -> N
 
 
 def test_written_clouds_are_sliced_in_the_observation_frame() -> None:
-    """gem-bag-infer's clouds carry base_link at the observation: a parked primitive stays where it was observed
-    in the written horizons, while the scored times are in the ego frame at each time (as the ground truth)."""
+    """The engine's clouds carry base_link at the observation: a parked primitive stays where it was observed
+    at every horizon, while the scoring frame (ego at each time, as the ground truth) sees it move back."""
     import torch
 
-    from bags.infer import slice_for_output
-    from gem_core.config import SMALL
     from gem_core.gaussians import GaussianWorld
+    from gem_core.streaming import Forecast, OccupancyFrame, StreamingEngine
 
     one = lambda *v: torch.tensor(v, dtype=torch.float32)[None, None]  # noqa: E731
     parked = GaussianWorld(means=one(5.0, 2.0, 0.5), t_anchor=one(1.0)[..., 0], vel_ego=one(-5.0, 0.0, 0.0),
-                           vel_dyn=one(0.0, 0.0, 0.0), alpha=one(0.0)[..., 0], scales=one(1.0, 1.0, 1.0),
-                           quats=one(1.0, 0.0, 0.0, 0.0), sigma_t=one(1.0)[..., 0], opacity=one(0.5)[..., 0],
+                           vel_dyn=one(0.0, 0.0, 0.0), alpha=one(0.0)[..., 0], scales=one(0.3, 0.3, 0.3),
+                           quats=one(1.0, 0.0, 0.0, 0.0), sigma_t=one(10.0)[..., 0], opacity=one(0.99)[..., 0],
                            logits=torch.zeros(1, 1, 18))
-    sliced = slice_for_output(parked, SMALL, [1.0, 3.0], [0.5, 3.0], "cpu")
-    assert sliced.times.tolist() == [[1.0, 3.0, 0.5, 3.0]]
-    means = sliced.means[0, :, 0]
-    assert means[:2].tolist() == [[10.0, 2.0, 0.5]] * 2                    # observation frame: it stays put
-    assert means[2:].tolist() == [[7.5, 2.0, 0.5], [-5.0, 2.0, 0.5]]        # ego frame at 0.5 s and 3 s
+    engine = StreamingEngine.load(SMALL, "", "cpu")
+    forecast = Forecast(parked, torch.zeros(1, SMALL.num_waypoints, 2), 0, 3.0, np.eye(4))
+    observed = engine.occupancy(forecast, [1.0, 3.0], 0.3)
+    scored = engine.occupancy(forecast, [0.5, 3.0], 0.3, frame=OccupancyFrame.EGO_AT_TIME)
+    centre = lambda v: v.centres.mean(0).tolist()  # noqa: E731
+    assert all(len(v.centres) for v in observed + scored)
+    np.testing.assert_allclose(centre(observed[0]), [10.0, 2.0, 0.5], atol=0.25)   # observation frame: it stays put
+    np.testing.assert_allclose(centre(observed[1]), [10.0, 2.0, 0.5], atol=0.25)
+    np.testing.assert_allclose(centre(scored[0]), [7.5, 2.0, 0.5], atol=0.25)      # ego frame at 0.5 s and 3 s
+    np.testing.assert_allclose(centre(scored[1]), [-5.0, 2.0, 0.5], atol=0.25)

@@ -8,7 +8,6 @@ dataset has no LIDAR_TOP).
 
 from __future__ import annotations
 
-import ctypes
 import gc
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ from gem_core.data.nuscenes import CAMERA_CHANNELS, NuScenesTables
 from gem_core.data.occ3d import Occ3DLocator, load_labels
 from gem_core.data.sample import Sample
 from gem_core.data.splits import resolve_split
+from gem_core.memory import release_freed_memory
 
 
 @dataclass(frozen=True)
@@ -231,18 +231,6 @@ def future_boxes_in(index: KeyframeIndex, future: range, global_to_now: np.ndarr
         yaw = _wrap(b[:, 2] + yaw_now)
         rows.append(np.column_stack([np.full(len(b), k, np.float64), xy, yaw, b[:, 3], b[:, 4]]))
     return np.concatenate(rows) if rows else np.zeros((0, 6))
-
-
-def release_freed_memory() -> None:
-    """Hand freed heap pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere)."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    trim = getattr(libc, "malloc_trim", None)
-    if trim is not None:
-        trim.argtypes = [ctypes.c_size_t]
-        trim(0)
 
 
 def ego_state_from_history(history: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -28,12 +28,24 @@ class RejectReason(enum.Enum):
 
 
 class InputRejected(ValueError):
-    """An input message the node cannot use; ``reason`` says which counter it goes to."""
+    """An input message the node cannot use; ``reason`` says which counter it goes to.
 
-    def __init__(self, reason: RejectReason, detail: str) -> None:
-        super().__init__(f"{reason.value}: {detail}")
+    Attributes:
+        reason: the counter.
+        detail: what was wrong, a sentence (without the camera: ``camera`` says which one).
+        camera: index of the camera the input came from (the node's camera order), or None for inputs that
+            are no one camera's (odometry, a whole frame).
+    """
+
+    def __init__(self, reason: RejectReason, detail: str, camera: int | None = None) -> None:
+        super().__init__(f"{reason.value}: " + (f"camera {camera}: " if camera is not None else "") + detail)
         self.reason = reason
         self.detail = detail
+        self.camera = camera
+
+    def for_camera(self, camera: int) -> InputRejected:
+        """The same rejection attributed to ``camera``."""
+        return InputRejected(self.reason, self.detail, camera)
 
 
 __all__ = ["RejectReason", "InputRejected"]

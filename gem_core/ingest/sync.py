@@ -16,13 +16,40 @@ from __future__ import annotations
 import bisect
 from collections import Counter, deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from gem_core.ingest.errors import InputRejected, RejectReason
 
+if TYPE_CHECKING:  # annotation only: the ingestion policy itself never runs torch
+    from gem_core.backbone import FrameFeatures
+
 NS = 1_000_000_000
+
+
+@dataclass
+class FrameCache:
+    """What a consumer (:class:`gem_core.streaming.StreamingEngine`) keeps with a frame, so that each frame is
+    decoded and encoded once however many forecasts it takes part in.
+
+    Attributes:
+        rgb: per camera, the network-size RGB image [H, W, 3] uint8; None until decoded.
+        intrinsics: [N, 3, 3] float32 camera matrices of those images (pixels); None until decoded.
+        features: the image encoder's features of the N images (batch 1); None until encoded.
+    """
+
+    rgb: list[np.ndarray] | None = None
+    intrinsics: np.ndarray | None = None
+    features: FrameFeatures | None = None
+
+    @property
+    def decoded(self) -> bool:
+        return self.rgb is not None
+
+    @property
+    def encoded(self) -> bool:
+        return self.features is not None
 
 
 @dataclass
@@ -33,15 +60,15 @@ class SyncedFrame:
         stamp_ns: the newest of the camera stamps (the frame's time, t = 0 of a forecast made from it).
         camera_stamps_ns: per camera, the message stamp.
         messages: per camera, the undecoded image message.
-        pose: [4, 4] float64 base -> odom at ``stamp_ns`` (nearest odometry), filled by the node; None before.
-        cache: per-frame results the node keeps with the frame (decoded images, encoder features).
+        pose: [4, 4] float64 base -> odom at ``stamp_ns`` (nearest odometry), filled by the feed; None before.
+        cache: the decoded images and encoder features kept with the frame (:class:`FrameCache`).
     """
 
     stamp_ns: int
     camera_stamps_ns: tuple[int, ...]
     messages: tuple[Any, ...]
     pose: np.ndarray | None = None
-    cache: dict[str, Any] = field(default_factory=dict)
+    cache: FrameCache = field(default_factory=FrameCache)
 
 
 class CameraSynchroniser:
@@ -98,8 +125,7 @@ class CameraSynchroniser:
         last = self.last_stamp_ns[camera]
         if last is not None and stamp_ns <= last:
             raise InputRejected(RejectReason.OUT_OF_ORDER,
-                                f"camera {camera}: stamp {stamp_ns * 1e-9:.3f} s is not after the previous "
-                                f"{last * 1e-9:.3f} s")
+                                f"stamp {stamp_ns * 1e-9:.3f} s is not after the previous {last * 1e-9:.3f} s", camera)
         self.last_stamp_ns[camera] = stamp_ns
         q = self.queues[camera]
         q.append((stamp_ns, msg))
@@ -232,4 +258,4 @@ class FrameHistory:
         return chosen[::-1]
 
 
-__all__ = ["SyncedFrame", "CameraSynchroniser", "PoseBuffer", "FrameHistory", "NS"]
+__all__ = ["FrameCache", "SyncedFrame", "CameraSynchroniser", "PoseBuffer", "FrameHistory", "NS"]

@@ -1,0 +1,245 @@
+"""The ingestion policy of gem_node and gem-bag-infer, in one class: camera message -> synchronised frame ->
+odometry pose -> keyframe -> history -> the T frames of the next forecast, with the time-jump and
+relocalisation resets.
+
+:class:`KeyframeFeed` holds the :class:`~gem_core.ingest.sync.CameraSynchroniser`, the
+:class:`~gem_core.ingest.sync.PoseBuffer` behind the :class:`~gem_core.ingest.odometry.OdometryGate`, and the
+:class:`~gem_core.ingest.sync.FrameHistory`. Its caller feeds it messages in arrival order (the node from its
+subscriptions, gem-bag-infer in the bag's order) and, for every posed frame it hands back, asks
+:meth:`KeyframeFeed.wants` (a keyframe?), prepares the frame (decodes its images: the part the node does
+outside its lock), then :meth:`KeyframeFeed.keep` and :meth:`KeyframeFeed.next_history`:
+
+    for frame in feed.add_image(camera, stamp_ns, msg).posed:     # or feed.add_odometry(stamp_ns, pose)
+        if feed.wants(frame):
+            try:
+                engine.decode(frame, ...)
+            except InputRejected as exc:
+                feed.reject(exc)
+                continue
+            if feed.keep(frame) and (frames := feed.next_history()) is not None:
+                ... forecast from frames ...
+
+Rules (the node's; its parameters of the same names, :class:`FeedConfig`):
+  * time: a stamp (camera or odometry) more than ``time_jump_threshold`` behind the newest one seen (a looped
+    bag) resets everything (TIME_JUMP_BACK, ``resets``); other stamps that go backwards are OUT_OF_ORDER;
+  * odometry: the gate drops implausible samples (ODOM_IMPLAUSIBLE); a jump that persists is a
+    relocalisation and resets everything, so that no forecast mixes poses across it;
+  * pose: a frame takes the odometry sample nearest its stamp once a sample at or after it arrived (or
+    after ``max_pending`` younger frames waited); none within ``odom_tolerance`` -> NO_ODOMETRY;
+  * keyframes: with ``keyframes_only`` a frame enters the history when it is at least ``keyframe_period -
+    sync_tolerance`` after the last kept one; else every posed frame does;
+  * each history (T frames, ``frame_dt`` apart, newest last) is handed out once.
+
+Every rejection is counted in ``rejected`` (and per camera in ``rejected_by_camera``), never raised.
+Plain Python + numpy; no ROS, no torch.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.odometry import OdometryGate, OdometryLimits
+from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
+
+
+@dataclass(frozen=True)
+class FeedConfig:
+    """The ingestion parameters; the defaults are gem_node's (tests/test_bags_infer.py checks they agree).
+
+    Attributes:
+        num_cameras: N cameras per frame, in the model's camera order.
+        frame_dt: s between the model's history frames (``ModelConfig.frame_dt``).
+        num_history: T frames per forecast (``ModelConfig.num_history``).
+        keyframe_period: s between keyframes (1 / the node's ``keyframe_rate``).
+        keyframes_only: only keyframes enter the history (the node's ``inference_trigger: keyframe``).
+        sync_tolerance: s, the largest camera stamp spread within a frame.
+        history_length: s of frames kept.
+        history_tolerance: s a history frame may be from its ideal time.
+        odom_tolerance: s, how near an odometry sample must be to a frame.
+        time_jump_threshold: s back that counts as a time jump (a looped bag) rather than out of order.
+        odom_limits: the odometry gate's plausibility limits.
+        max_pending: synchronised frames that may wait for a later odometry sample.
+    """
+
+    num_cameras: int = 6
+    frame_dt: float = 0.5
+    num_history: int = 5
+    keyframe_period: float = 0.5
+    keyframes_only: bool = True
+    sync_tolerance: float = 0.05
+    history_length: float = 2.0
+    history_tolerance: float = 0.1
+    odom_tolerance: float = 0.25
+    time_jump_threshold: float = 1.0
+    odom_limits: OdometryLimits = field(default_factory=OdometryLimits)
+    max_pending: int = 3
+
+    def __post_init__(self) -> None:
+        if self.keyframe_period <= self.sync_tolerance:
+            raise ValueError(f"FeedConfig: keyframe_period {self.keyframe_period} s must exceed sync_tolerance "
+                             f"{self.sync_tolerance} s")
+
+
+@dataclass
+class ImageUpdate:
+    """What one camera message did.
+
+    Attributes:
+        synchronised: the frame it completed (before it has a pose), or None.
+        posed: frames that now have their pose, oldest first: hand each to :meth:`KeyframeFeed.wants`.
+    """
+
+    synchronised: SyncedFrame | None = None
+    posed: list[SyncedFrame] = field(default_factory=list)
+
+
+class KeyframeFeed:
+    """The ingestion policy (see the module docstring).
+
+    Args:
+        cfg: the parameters.
+        on_reject: called with every rejection after it is counted (the node logs it); None = count only.
+        on_reset: called with a sentence saying why, after every reset (time jump, relocalisation).
+
+    Attributes:
+        rejected: reason -> count (the caller may count its own reasons here too: INFERENCE_BUSY, ...).
+        rejected_by_camera: (camera, reason) -> count, for rejections that name a camera.
+        resets: history resets (time jumps back and odometry relocalisations).
+    """
+
+    def __init__(self, cfg: FeedConfig, on_reject: Callable[[InputRejected], None] | None = None,
+                 on_reset: Callable[[str], None] | None = None) -> None:
+        self.cfg = cfg
+        self.sync = CameraSynchroniser(cfg.num_cameras, cfg.sync_tolerance)
+        self.poses = PoseBuffer(span_s=max(5.0, 2 * cfg.history_length))
+        self.gate = OdometryGate(cfg.odom_limits)
+        self.history = FrameHistory(cfg.history_length, cfg.frame_dt, cfg.num_history, cfg.history_tolerance)
+        self.pending: list[SyncedFrame] = []  # synchronised frames waiting for odometry
+        self.rejected: Counter[RejectReason] = Counter()
+        self.rejected_by_camera: Counter[tuple[int, RejectReason]] = Counter()
+        self.resets = 0
+        self.newest_seen_ns: int | None = None
+        self.last_kept_ns: int | None = None
+        self.last_inferred_ns: int | None = None
+        self._keyframe_spacing_ns = (cfg.keyframe_period - cfg.sync_tolerance) * NS
+        self._time_jump_ns = cfg.time_jump_threshold * NS
+        self._on_reject = on_reject
+        self._on_reset = on_reset
+
+    # --- counting --------------------------------------------------------------------------------------
+    def reject(self, exc: InputRejected) -> None:
+        """Count one rejected input (by camera too when ``exc.camera`` is set) and report it."""
+        self.rejected[exc.reason] += 1
+        if exc.camera is not None:
+            self.rejected_by_camera[(exc.camera, exc.reason)] += 1
+        if self._on_reject is not None:
+            self._on_reject(exc)
+
+    def reset(self, why: str) -> None:
+        """Forget every frame, pose and queued message (counted in ``resets``); ``why`` goes to ``on_reset``."""
+        self.resets += 1
+        self.sync.reset()
+        self.poses.reset()
+        self.gate.reset()
+        self.history.reset()
+        self.pending.clear()
+        self.last_kept_ns = self.last_inferred_ns = None
+        if self._on_reset is not None:
+            self._on_reset(why)
+
+    def _check_time(self, stamp_ns: int) -> None:
+        if self.newest_seen_ns is not None and stamp_ns < self.newest_seen_ns - self._time_jump_ns:
+            self.rejected[RejectReason.TIME_JUMP_BACK] += 1
+            why = f"time jumped back from {self.newest_seen_ns / NS:.3f} s to {stamp_ns / NS:.3f} s"
+            self.newest_seen_ns = stamp_ns
+            self.reset(why)
+        elif self.newest_seen_ns is None or stamp_ns > self.newest_seen_ns:
+            self.newest_seen_ns = stamp_ns
+
+    # --- inputs ----------------------------------------------------------------------------------------
+    def add_image(self, camera: int, stamp_ns: int, msg: Any) -> ImageUpdate:
+        """Feed one camera message (header stamp ``stamp_ns``; ``msg`` is kept undecoded in the frame)."""
+        self._check_time(stamp_ns)
+        try:
+            frame = self.sync.add(camera, stamp_ns, msg)
+        except InputRejected as exc:
+            self.reject(exc)
+            return ImageUpdate()
+        if frame is None:
+            return ImageUpdate()
+        self.pending.append(frame)
+        return ImageUpdate(frame, self._resolve_pending())
+
+    def add_odometry(self, stamp_ns: int, pose: np.ndarray) -> list[SyncedFrame]:
+        """Feed one odometry sample: ``pose`` [4, 4] float64 base -> odom at ``stamp_ns``. Returns the frames it
+        gave a pose to, oldest first."""
+        self._check_time(stamp_ns)
+        try:  # physically implausible jumps are dropped; one that persists resets the history
+            relocalised = self.gate.check(stamp_ns, pose)
+        except InputRejected as exc:
+            self.reject(exc)
+            return []
+        if relocalised:
+            self.reset(f"odometry jumped and stayed there for odom_relocalise_after = "
+                       f"{self.cfg.odom_limits.relocalise_after} s (relocalisation {self.gate.relocalisations})")
+        try:
+            self.poses.add(stamp_ns, pose)
+        except InputRejected as exc:
+            self.reject(exc)
+            return []
+        self.gate.accept(stamp_ns, pose)
+        return self._resolve_pending()
+
+    def _resolve_pending(self) -> list[SyncedFrame]:
+        """Give waiting frames their nearest odometry pose once it is decided; returns them, oldest first."""
+        posed: list[SyncedFrame] = []
+        newest = self.poses.newest_ns
+        while self.pending:
+            frame = self.pending[0]
+            decided = newest is not None and newest >= frame.stamp_ns
+            if not decided and len(self.pending) <= self.cfg.max_pending:
+                break
+            self.pending.pop(0)
+            pose = self.poses.nearest(frame.stamp_ns, self.cfg.odom_tolerance)
+            if pose is None:
+                self.reject(InputRejected(RejectReason.NO_ODOMETRY, f"no odometry within {self.cfg.odom_tolerance} s "
+                                                                    f"of frame {frame.stamp_ns / NS:.3f} s"))
+                continue
+            frame.pose = pose
+            posed.append(frame)
+        return posed
+
+    # --- keyframes and history -------------------------------------------------------------------------
+    def wants(self, frame: SyncedFrame) -> bool:
+        """Whether a posed frame is to enter the history (a keyframe, or any frame without ``keyframes_only``)."""
+        if not self.cfg.keyframes_only or self.last_kept_ns is None:
+            return True
+        return frame.stamp_ns - self.last_kept_ns >= self._keyframe_spacing_ns
+
+    def keep(self, frame: SyncedFrame) -> bool:
+        """Store a wanted (and prepared) frame in the history; False when it is rejected (OUT_OF_ORDER)."""
+        try:
+            self.history.add(frame)
+        except InputRejected as exc:
+            self.reject(exc)
+            return False
+        self.last_kept_ns = frame.stamp_ns
+        return True
+
+    def next_history(self) -> list[SyncedFrame] | None:
+        """The T frames of the next forecast (oldest first), once per newest frame; None when the history is
+        short or its newest frame was handed out already."""
+        frames = self.history.select()
+        if frames is None or frames[-1].stamp_ns == self.last_inferred_ns:
+            return None
+        self.last_inferred_ns = frames[-1].stamp_ns
+        return frames
+
+
+__all__ = ["FeedConfig", "ImageUpdate", "KeyframeFeed"]
