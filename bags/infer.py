@@ -240,13 +240,15 @@ def world_arrays(world: Any) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------------------- running
 @dataclass(frozen=True)
 class InferOptions:
-    """Attributes: horizons (s), min_probability (occupancy threshold), device, max_inferences (0 = all)."""
+    """Attributes: horizons (s), min_probability (occupancy threshold), max_inferences (0 = all), progress (a
+    progress bar), score (against the bag's ground truth when it has some; a dense splat of the Occ3D grid at
+    six times per forecast)."""
 
     horizons: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
     min_probability: float = 0.5
-    device: str = "cpu"
     max_inferences: int = 0
     progress: bool = True
+    score: bool = True
 
 
 def future_ground_truth(ctx: BagContext, now: int, dt: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
@@ -365,10 +367,10 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                     writer.write(GEM_PLAN_TOPIC, now, plan_message(now, engine.plan_poses(forecast)))
                     writer.write(GEM_GAUSSIANS_TOPIC, now, m.gaussian_world(now, BASE_FRAME, world_arrays(forecast.world),
                                                                             cfg.horizon, CLASS_NAMES))
-                    gts = future_ground_truth(ctx, now, cfg.frame_dt)
+                    gts = future_ground_truth(ctx, now, cfg.frame_dt) if opts.score else []
                     if any(g is not None for g in gts):
                         scored += 1
-                        pred = engine.dense_labels(forecast, eval_times, opts.min_probability)
+                        pred = engine.dense_labels(forecast, eval_times, opts.min_probability, OCC3D_GRID)
                         for k, g in enumerate(gts):
                             if g is not None:
                                 occ_metrics.update(torch.from_numpy(pred[k]), torch.from_numpy(g[0].astype(np.int64)),
@@ -444,8 +446,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           stacklevel=1)
         engine = StreamingEngine.load(cfg, str(args.checkpoint or ""), args.device, args.encoder_precision,
                                       grid=OCC3D_GRID)
-        opts = InferOptions(tuple(args.horizons), args.min_probability, args.device, args.max_inferences,
-                            not args.quiet)
+        opts = InferOptions(tuple(args.horizons), args.min_probability, args.max_inferences, not args.quiet)
         occ3d = Occ3DLocator(args.occ3d_root) if args.occ3d_root is not None else None
         path, count, report = run_inference(args.bag, args.out, engine, opts, args.overwrite, occ3d)
     except (BagInputError, FileExistsError, FileNotFoundError, ValueError) as exc:

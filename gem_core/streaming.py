@@ -307,7 +307,8 @@ class StreamingEngine:
     @torch.inference_mode()
     def occupancy(self, forecast: Forecast, times_s: Sequence[float], min_probability: float,
                   classes: Sequence[int] | None = None, min_alpha: float = 0.0,
-                  frame: OccupancyFrame = OccupancyFrame.OBSERVATION) -> list[OccupiedVoxels]:
+                  frame: OccupancyFrame = OccupancyFrame.OBSERVATION, grid: GridConfig | None = None
+                  ) -> list[OccupiedVoxels]:
         """Occupied voxels at each query time (one splat for all of them).
 
         Args:
@@ -319,6 +320,7 @@ class StreamingEngine:
             frame: the frame of the centres (:class:`OccupancyFrame`). OBSERVATION slices a decoupled world
                 there directly (``GaussianWorld.slice_at(t, frame_time=0.0)``: the grid box stays around the
                 observed ego); other worlds are sliced in the ego frame at t and moved by the plan's pose at t.
+            grid: the voxel grid (default: the engine's).
 
         Returns:
             One :class:`OccupiedVoxels` per query time.
@@ -328,7 +330,7 @@ class StreamingEngine:
         at_time = frame is OccupancyFrame.EGO_AT_TIME
         sliced = forecast.world.slice_at(times, frame_time=0.0) if direct and not at_time \
             else forecast.world.slice_at(times)
-        occ = splat_sparse(sliced, self.grid, min_probability=min_probability, classes=classes,
+        occ = splat_sparse(sliced, grid or self.grid, min_probability=min_probability, classes=classes,
                            backend=self.splat_backend, min_alpha=min_alpha)
         t_index = occ.indices[:, 1].cpu().numpy()
         centres, labels, prob = occ.centres.cpu().numpy(), occ.labels.cpu().numpy(), occ.probability.cpu().numpy()
@@ -345,17 +347,23 @@ class StreamingEngine:
                    for v in out]
         return out
 
-    def dense_labels(self, forecast: Forecast, times_s: Sequence[float], min_probability: float = 0.5) -> np.ndarray:
-        """Predicted labels on the whole grid in the ego frame at each time (as Occ3D's future labels; scoring).
+    def dense_labels(self, forecast: Forecast, times_s: Sequence[float], min_probability: float = 0.5,
+                     grid: GridConfig | None = None) -> np.ndarray:
+        """Predicted labels on a whole grid in the ego frame at each time (as Occ3D's future labels; scoring).
+
+        Args:
+            grid: the ground truth's grid (default: the model's, Occ3D's for the presets).
 
         Returns:
             [S, X, Y, Z] int64: the argmax label where occupancy >= ``min_probability``, else FREE.
         """
-        out = np.full((len(times_s), *self.grid.shape), FREE, np.int64)
-        origin = np.asarray(self.grid.origin, dtype=np.float64)
-        shape = np.asarray(self.grid.shape)
-        for s, vox in enumerate(self.occupancy(forecast, times_s, min_probability, frame=OccupancyFrame.EGO_AT_TIME)):
-            idx = np.floor((vox.centres.astype(np.float64) - origin) / self.grid.voxel_size).astype(np.int64)
+        grid = grid or self.cfg.grid
+        out = np.full((len(times_s), *grid.shape), FREE, np.int64)
+        origin = np.asarray(grid.origin, dtype=np.float64)
+        shape = np.asarray(grid.shape)
+        for s, vox in enumerate(self.occupancy(forecast, times_s, min_probability, frame=OccupancyFrame.EGO_AT_TIME,
+                                               grid=grid)):
+            idx = np.floor((vox.centres.astype(np.float64) - origin) / grid.voxel_size).astype(np.int64)
             idx = np.clip(idx, 0, shape - 1)
             out[s, idx[:, 0], idx[:, 1], idx[:, 2]] = vox.labels
         return out

@@ -79,8 +79,12 @@ def test_gate_defaults_are_the_nodes_parameters() -> None:
 
 
 def test_bag_infer_drops_implausible_odometry_and_restarts_after_a_relocalisation() -> None:
-    from bags.infer import KeyframeFeed, plausible_odometry
+    from dataclasses import replace
+
+    from bags.infer import feed_config, plausible_odometry
     from gem_core.config import SMALL
+    from gem_core.ingest.errors import RejectReason
+    from gem_core.ingest.feed import KeyframeFeed
 
     stamps = np.arange(20, dtype=np.int64) * HALF
     xs = [5.0 * k * 0.5 for k in range(20)]
@@ -91,11 +95,16 @@ def test_bag_infer_drops_implausible_odometry_and_restarts_after_a_relocalisatio
     keep, relocalisations = plausible_odometry(stamps, np.stack([pose(x) for x in xs]))
     assert keep.tolist() == [True] * 3 + [False] * 2 + [True] * 5 + [False] * 2 + [True] * 8
     assert relocalisations == (int(stamps[12]),)
-    # the offline feed restarts its history at the relocalisation (as the node resets), so no forecast spans it
-    feed = KeyframeFeed(SMALL, num_cameras=1, pose_of=lambda ns: np.eye(4), relocalisations=relocalisations)
-    outputs = [feed.add(0, int(s), None) for s in stamps]
-    spans = [(f[0].stamp_ns, f[-1].stamp_ns) for f in outputs if f is not None]
-    assert feed.resets == 1 and spans
+    # gem-bag-infer's feed (gem_node's policy) drops the outliers and restarts its history at the relocalisation
+    # (as the node resets), so no forecast spans it
+    feed = KeyframeFeed(replace(feed_config(SMALL), num_cameras=1))
+    spans = []
+    for stamp, x in zip(stamps.tolist(), xs):
+        for frame in feed.add_odometry(stamp, pose(x)) + feed.add_image(0, stamp, None).posed:
+            if feed.wants(frame) and feed.keep(frame) and (frames := feed.next_history()) is not None:
+                spans.append((frames[0].stamp_ns, frames[-1].stamp_ns))
+    assert feed.resets == 1 and feed.gate.relocalisations == 1 and spans
+    assert feed.rejected[RejectReason.ODOM_IMPLAUSIBLE] == 4
     assert all(not (a < relocalisations[0] <= b) for a, b in spans), spans
 
 
