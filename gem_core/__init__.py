@@ -23,6 +23,8 @@ _EXPORTS: dict[str, str] = {
     # the network
     "GEM": "model", "GEMInput": "model", "GEMOutput": "model", "FrameFeatures": "backbone",
     "ego_induced_velocity": "heads", "plan_pose_at": "heads",
+    # streaming inference (gem_node, gem-bag-infer)
+    "StreamingEngine": "streaming", "Forecast": "streaming",
     # training and evaluation
     "gem_loss": "losses", "LossTerms": "losses", "OccupancyMetrics": "metrics", "PlanningMetrics": "metrics",
     "save_checkpoint": "checkpoint", "load_checkpoint": "checkpoint", "load_model": "checkpoint",

@@ -1,5 +1,6 @@
 """The ROS-free ingestion policy shared by gem_node and the bag tools (gem-bag-infer): what an input is
-rejected for (`errors`), camera synchronisation and the keyframe history with its time-jump rule (`sync`),
-and the odometry plausibility gate (`odometry`). Plain Python + numpy: no ROS, no torch."""
+rejected for (`errors`), camera synchronisation and the keyframe history (`sync`), the odometry plausibility
+gate (`odometry`), and the policy that ties them together with its time-jump and relocalisation resets (`feed`:
+`KeyframeFeed`). Plain Python + numpy: no ROS, no torch."""
 
-__all__ = ["errors", "sync", "odometry"]
+__all__ = ["errors", "sync", "odometry", "feed"]
