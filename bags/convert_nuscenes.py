@@ -33,7 +33,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from bags import messages as m
@@ -43,7 +42,7 @@ from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, LIDAR_CHANNEL, LIDAR_TOPIC
                          ODOM_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
                          optical_frame_id, raw_image_topic)
 from gem_core.classes import FREE
-from gem_core.geometry import quat_to_rotmat, rotmat_to_quat
+from gem_core.geometry import quat_wxyz_from_rotation, rotation_from_quat_wxyz
 from gem_core.ingest.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ
 from gem_core.config import OCC3D_GRID
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
@@ -237,8 +236,8 @@ def _static_tf(streams: SceneStreams) -> Any:
         if ch not in CAMERA_CHANNELS:
             transforms.append(m.transform_stamped(ns, BASE_FRAME, frame_id(ch), ex.translation, ex.rotation_wxyz))
             continue
-        optical = quat_to_rotmat(torch.tensor(ex.rotation_wxyz, dtype=torch.float64)).numpy()
-        body = rotmat_to_quat(torch.from_numpy(optical @ OPTICAL_IN_BODY.T)).tolist()
+        optical = rotation_from_quat_wxyz(ex.rotation_wxyz)
+        body = quat_wxyz_from_rotation(optical @ OPTICAL_IN_BODY.T).tolist()
         transforms.append(m.transform_stamped(ns, BASE_FRAME, frame_id(ch), ex.translation, body))
         transforms.append(m.transform_stamped(ns, frame_id(ch), optical_frame_id(ch), (0.0, 0.0, 0.0),
                                               OPTICAL_IN_BODY_WXYZ))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gem_core.data.nuscenes import quat_wxyz_to_rotmat
+from gem_core.geometry import rotation_from_quat_wxyz
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ def ego_track(stamps_us: list[int], translations: list, rotations_wxyz: list,
     trans = np.asarray(translations, dtype=np.float64).reshape(-1, 3)[idx]
     rots = np.asarray(rotations_wxyz, dtype=np.float64).reshape(-1, 4)[idx]
     rots /= np.linalg.norm(rots, axis=1, keepdims=True)
-    mats = np.stack([quat_wxyz_to_rotmat(q) for q in rots]) if len(rots) else np.zeros((0, 3, 3))
+    mats = rotation_from_quat_wxyz(rots) if len(rots) else np.zeros((0, 3, 3))
     n = len(stamps_ns)
     linear = np.zeros((n, 3))
     angular = np.zeros((n, 3))

@@ -47,8 +47,8 @@ from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
 from gem_core.classes import CLASS_NAMES, FREE
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
-from gem_core.data.nuscenes import pose_matrix
-from gem_core.data.occ3d import Occ3DLocator, load_labels
+from gem_core.geometry import pose_matrix_wxyz
+from gem_core.data.occ3d import Occ3DLocator, dense_ground_truth, load_labels
 from gem_core.gaussians import GaussianWorld, SlicedGaussians
 from gem_core.heads import plan_pose_at
 from gem_core.ingest.errors import InputRejected, RejectReason
@@ -105,24 +105,6 @@ class BagContext:
         return min(cands, key=lambda j: abs(int(self.odom_stamps[j]) - ns))
 
 
-def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray]:
-    """Dense (semantics [X, Y, Z] uint8, camera mask [X, Y, Z] bool) from an /occ3d/ground_truth cloud.
-
-    Voxels not in the cloud are free and not camera-visible (the converter lists every occupied voxel
-    and every camera-visible one).
-    """
-    sem = np.full(grid.shape, FREE, np.uint8)
-    mask = np.zeros(grid.shape, bool)
-    origin = np.array(grid.origin)
-    xyz = np.stack([points["x"], points["y"], points["z"]], 1).astype(np.float64)
-    idx = np.floor((xyz - origin) / grid.voxel_size).astype(np.int64)
-    inside = ((idx >= 0) & (idx < np.array(grid.shape))).all(1)
-    i, j, k = idx[inside].T
-    sem[i, j, k] = points["label"][inside]
-    mask[i, j, k] = points["visible"][inside].astype(bool)
-    return sem, mask
-
-
 def plausible_odometry(stamps: np.ndarray, poses: np.ndarray, limits: OdometryLimits = ODOM_LIMITS
                        ) -> tuple[np.ndarray, tuple[int, ...]]:
     """Which odometry samples gem_node would use (:class:`gem_core.ingest.odometry.OdometryGate`, its defaults).
@@ -176,7 +158,7 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
         elif conn.topic == ODOM_TOPIC:
             t, q = m.odometry_pose(msg)
             stamps.append(m.stamp_to_ns(msg.header.stamp))
-            poses.append(pose_matrix(t, q))
+            poses.append(pose_matrix_wxyz(t, q))
             lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
             twists.append([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z])
         elif conn.topic == OCC3D_GT_TOPIC:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from bags.typestore import bag_typestore
-from gem_core.data.nuscenes import pose_matrix
+from gem_core.geometry import pose_matrix_wxyz
 
 # sensor_msgs/PointField datatypes <-> numpy dtypes (little endian).
 _POINTFIELD_DTYPES: dict[int, np.dtype] = {
@@ -172,7 +172,7 @@ def tf_message(transforms: Sequence[Any]) -> Any:
 def transform_to_matrix(tf_msg: Any) -> np.ndarray:
     """[4, 4] float64 homogeneous matrix (child -> parent) of a TransformStamped."""
     tr = tf_msg.transform.translation
-    return pose_matrix([tr.x, tr.y, tr.z], quaternion_wxyz(tf_msg.transform.rotation))
+    return pose_matrix_wxyz([tr.x, tr.y, tr.z], quaternion_wxyz(tf_msg.transform.rotation))
 
 
 def odometry(ns: int, translation: Sequence[float], q_wxyz: Sequence[float], linear: Sequence[float],

@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from gem_core.config import OCC3D_GRID, GridConfig
+from gem_core.geometry import pose_matrix_wxyz
 from gem_core.metrics import HorizonScores, OccupancyMetrics, PlanningMetrics
 
 __all__ = [
@@ -325,17 +326,12 @@ def load_prediction(folder: Path, grid: GridConfig = OCC3D_GRID) -> tuple[np.nda
 
 
 def _pose_matrix(pose: dict, where: str) -> np.ndarray:
-    from gem_core.geometry import quat_to_rotmat
-
+    """[4, 4] float64 ego -> global of an Occ3D ``ego_pose`` record (translation, rotation (w, x, y, z))."""
     try:
-        t = np.asarray(pose["translation"], dtype=np.float64)
-        q = torch.tensor(pose["rotation"], dtype=torch.float64)
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{where}: ego_pose needs 'translation' and 'rotation' (w, x, y, z)") from exc
-    m = np.eye(4)
-    m[:3, :3] = quat_to_rotmat(q).numpy()
-    m[:3, 3] = t
-    return m
+        return pose_matrix_wxyz(pose["translation"], pose["rotation"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: ego_pose needs 'translation' (3 numbers) and 'rotation' (w, x, y, z): "
+                         f"{exc}") from exc
 
 
 def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask: bool = True,

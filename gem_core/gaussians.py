@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from gem_core.classes import NUM_CLASSES
-from gem_core.geometry import quat_normalize, quat_to_rotmat
+from gem_core.geometry import quat_normalize, rotation_from_quat_wxyz
 
 __all__ = [
     "GaussianWorld", "FullGaussianWorld", "SlicedGaussians",
@@ -242,7 +242,7 @@ class GaussianWorld(_TensorValue):
     @property
     def covariance(self) -> Tensor:
         """Σ_{s|t} = R S Sᵀ Rᵀ: [B, Q, 3, 3] m²."""
-        r = quat_to_rotmat(self.quats)
+        r = rotation_from_quat_wxyz(self.quats)
         rs = r * self.scales[..., None, :]
         return rs @ rs.transpose(-1, -2)
 
@@ -357,7 +357,7 @@ def rotation_4d(q_left: Tensor, q_right: Tensor) -> Tensor:
     """4D rotation R4 = L(q_l) R(q_r) acting on (x, y, z, t) coordinates.
 
     The 4D point (x, y, z, t) is identified with the quaternion (t, x, y, z), so R4 u = q_l ⊗ u ⊗ q_r.
-    With q_r = conj(q_l) it rotates xyz by quat_to_rotmat(q_l) and leaves t unchanged (no space-time coupling).
+    With q_r = conj(q_l) it rotates xyz by rotation_from_quat_wxyz(q_l) and leaves t unchanged (no space-time coupling).
 
     Args:
         q_left, q_right: [..., 4] quaternions (w, x, y, z); normalised here.

@@ -1,49 +1,140 @@
-"""Quaternions (w, x, y, z), rigid transforms and pinhole camera projection.
+"""Quaternions, rigid transforms and pinhole camera projection: the project's one home for them.
 
-Conventions: quaternions are scalar-first (w, x, y, z) as in nuScenes; a rigid transform is a
-4x4 homogeneous matrix ``T_a_from_b`` mapping points in frame b to frame a. All functions are
-batched over leading dimensions and differentiable.
+Conventions: inside gem_core quaternions are scalar-first (w, x, y, z), as in nuScenes; ROS messages carry
+them scalar-last (x, y, z, w), and every function that takes or returns a quaternion says which order in its
+name (``rotation_from_quat_wxyz``, ``pose_matrix_xyzw``, ...). A rigid transform is a 4x4 homogeneous matrix
+``T_a_from_b`` mapping points in frame b to frame a.
+
+The quaternion functions take either a torch Tensor or a numpy array (or a plain sequence) and answer in
+kind: tensors stay tensors (batched over leading dimensions, differentiable; used inside the model), anything
+else becomes float64 numpy (poses from dataset records and ROS messages; no torch op runs, so the node's input
+callbacks can use them). The rotation formula is written once, for both.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
+ArrayLike = np.ndarray | Sequence[float] | Sequence[Sequence[float]]
+"""What the numpy paths accept: an array or nested sequences of numbers."""
+_T = TypeVar("_T", Tensor, np.ndarray)
+
 
 def quat_normalize(q: Tensor, eps: float = 1e-12) -> Tensor:
-    """Normalise quaternions. q: [..., 4] (w, x, y, z) -> unit quaternions [..., 4]."""
+    """Normalise quaternions (either order). q: [..., 4] -> unit quaternions [..., 4]; differentiable."""
     return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
-def quat_to_rotmat(q: Tensor) -> Tensor:
-    """Rotation matrices from quaternions.
+def _unit_quats_numpy(q: ArrayLike) -> np.ndarray:
+    """[..., 4] float64 unit quaternions (either order).
+
+    Raises:
+        ValueError: not [..., 4], non-finite, or of (near) zero length, naming the quaternion.
+    """
+    a = np.asarray(q, dtype=np.float64)
+    if a.shape[-1:] != (4,):
+        raise ValueError(f"quaternions must have a last dimension of 4, got shape {a.shape}")
+    n = np.sqrt((a * a).sum(-1, keepdims=True))
+    if not (np.isfinite(n).all() and (n > 1e-9).all()):
+        raise ValueError(f"zero-length or non-finite quaternion {a.tolist()}")
+    return a / n
+
+
+def _rotation_entries(w, x, y, z):  # noqa: ANN001, ANN202 - floats, arrays or tensors alike
+    """The nine entries (row-major) of the rotation matrix of the unit quaternion w + xi + yj + zk."""
+    return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+
+
+def wxyz_from_xyzw(q: _T) -> _T:
+    """Reorder quaternions [..., 4] from ROS's (x, y, z, w) to gem_core's (w, x, y, z)."""
+    return q[..., [3, 0, 1, 2]]
+
+
+def xyzw_from_wxyz(q: _T) -> _T:
+    """Reorder quaternions [..., 4] from gem_core's (w, x, y, z) to ROS's (x, y, z, w)."""
+    return q[..., [1, 2, 3, 0]]
+
+
+def rotation_from_quat_wxyz(q: Tensor | ArrayLike) -> Tensor | np.ndarray:
+    """Rotation matrices R (v' = R v) from quaternions (w, x, y, z).
 
     Args:
-        q: [..., 4] quaternions (w, x, y, z); normalised here, so any non-zero length is accepted.
+        q: [..., 4] (w, x, y, z), normalised here, so any non-zero length is accepted. A Tensor (any float
+            dtype and device; differentiable, a zero quaternion is clamped) or array-like (float64).
 
     Returns:
-        [..., 3, 3] rotation matrices R such that v' = R v.
+        [..., 3, 3]: a Tensor for a Tensor, else float64 numpy.
+
+    Raises:
+        ValueError: the last dimension is not 4; for arrays also a zero-length or non-finite quaternion.
     """
-    if q.shape[-1] != 4:
-        raise ValueError(f"quaternions must have a last dimension of 4 (w, x, y, z), got shape {tuple(q.shape)}")
-    w, x, y, z = quat_normalize(q).unbind(-1)
-    r00 = 1 - 2 * (y * y + z * z)
-    r01 = 2 * (x * y - w * z)
-    r02 = 2 * (x * z + w * y)
-    r10 = 2 * (x * y + w * z)
-    r11 = 1 - 2 * (x * x + z * z)
-    r12 = 2 * (y * z - w * x)
-    r20 = 2 * (x * z - w * y)
-    r21 = 2 * (y * z + w * x)
-    r22 = 1 - 2 * (x * x + y * y)
-    return torch.stack([r00, r01, r02, r10, r11, r12, r20, r21, r22], dim=-1).reshape(*q.shape[:-1], 3, 3)
+    if isinstance(q, Tensor):
+        if q.shape[-1:] != (4,):
+            raise ValueError(f"quaternions must have a last dimension of 4 (w, x, y, z), got shape {tuple(q.shape)}")
+        w, x, y, z = quat_normalize(q).unbind(-1)
+        return torch.stack(_rotation_entries(w, x, y, z), dim=-1).reshape(*q.shape[:-1], 3, 3)
+    a = _unit_quats_numpy(q)
+    w, x, y, z = np.moveaxis(a, -1, 0)
+    return np.stack(_rotation_entries(w, x, y, z), axis=-1).reshape(*a.shape[:-1], 3, 3)
 
 
-def rotmat_to_quat(r: Tensor) -> Tensor:
-    """Quaternions (w, x, y, z) with w >= 0 from rotation matrices r: [..., 3, 3]."""
+def rotation_from_quat_xyzw(q: Tensor | ArrayLike) -> Tensor | np.ndarray:
+    """Rotation matrices [..., 3, 3] from ROS-order quaternions (x, y, z, w) [..., 4]; as
+    :func:`rotation_from_quat_wxyz` otherwise."""
+    return rotation_from_quat_wxyz(wxyz_from_xyzw(q if isinstance(q, Tensor) else np.asarray(q, dtype=np.float64)))
+
+
+def pose_matrix_wxyz(translation: ArrayLike, q_wxyz: ArrayLike) -> np.ndarray:
+    """[4, 4] float64 rigid transform from a translation [3] (m) and a (w, x, y, z) quaternion [4] (a nuScenes
+    record's ``translation`` / ``rotation``); the quaternion is normalised here.
+
+    Raises:
+        ValueError: a zero-length or non-finite quaternion, or a translation that is not 3 numbers.
+    """
+    t = np.asarray(translation, dtype=np.float64)
+    if t.shape != (3,):
+        raise ValueError(f"translation must be 3 numbers (x, y, z), got {t.tolist()}")
+    out = np.eye(4)
+    out[:3, :3] = rotation_from_quat_wxyz(np.asarray(q_wxyz, dtype=np.float64).reshape(4))
+    out[:3, 3] = t
+    return out
+
+
+def pose_matrix_xyzw(translation: ArrayLike, q_xyzw: ArrayLike) -> np.ndarray:
+    """[4, 4] float64 rigid transform from a translation [3] (m) and a ROS (x, y, z, w) quaternion [4]
+    (geometry_msgs Pose / Transform); the quaternion is normalised here.
+
+    Raises:
+        ValueError: a zero-length or non-finite quaternion, or a translation that is not 3 numbers.
+    """
+    return pose_matrix_wxyz(translation, wxyz_from_xyzw(np.asarray(q_xyzw, dtype=np.float64).reshape(4)))
+
+
+def quat_wxyz_from_rotation(r: Tensor | ArrayLike) -> Tensor | np.ndarray:
+    """Quaternions (w, x, y, z) with w >= 0 of rotation matrices.
+
+    Args:
+        r: [..., 3, 3] rotation matrices: a Tensor (batched, the best-conditioned of the four candidate
+            solutions per element) or array-like (float64, Shepperd's method per matrix).
+
+    Returns:
+        [..., 4] unit quaternions (w, x, y, z), w >= 0: a Tensor for a Tensor, else float64 numpy.
+    """
+    if not isinstance(r, Tensor):
+        m = np.asarray(r, dtype=np.float64)
+        if m.shape[-2:] != (3, 3):
+            raise ValueError(f"rotation matrices must be [..., 3, 3], got shape {m.shape}")
+        flat = m.reshape(-1, 3, 3)
+        return np.stack([_shepperd_wxyz(x) for x in flat]).reshape(*m.shape[:-2], 4) if len(flat) \
+            else np.zeros((*m.shape[:-2], 4))
     if r.shape[-2:] != (3, 3):
         raise ValueError(f"rotation matrices must be [..., 3, 3], got shape {tuple(r.shape)}")
     m = r
@@ -73,8 +164,28 @@ def rotmat_to_quat(r: Tensor) -> Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
 
 
-def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product a ⊗ b of quaternions [..., 4] (w, x, y, z)."""
+def _shepperd_wxyz(m: np.ndarray) -> np.ndarray:
+    """Quaternion (w, x, y, z), w >= 0, of one rotation matrix [3, 3] float64 (Shepperd's method)."""
+    tr = np.trace(m)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    a = np.asarray(q)
+    a = a / np.linalg.norm(a)
+    return a if a[0] >= 0 else -a
+
+
+def quat_multiply_wxyz(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a ⊗ b of quaternions [..., 4] (w, x, y, z): the rotation of ``a`` after ``b``."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
     return torch.stack([
@@ -85,23 +196,32 @@ def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
     ], dim=-1)
 
 
-def yaw_to_quat(yaw: Tensor) -> Tensor:
-    """Quaternions (w, x, y, z) of rotations about +z by ``yaw`` radians: [...] -> [..., 4]."""
-    half = yaw / 2
-    zero = torch.zeros_like(half)
-    return torch.stack([torch.cos(half), zero, zero, torch.sin(half)], dim=-1)
+def quat_wxyz_from_yaw(yaw: Tensor | ArrayLike | float) -> Tensor | np.ndarray:
+    """Quaternions (w, x, y, z) of rotations about +z by ``yaw`` radians: [...] -> [..., 4] (a Tensor for a
+    Tensor, else float64 numpy)."""
+    if isinstance(yaw, Tensor):
+        half = yaw / 2
+        zero = torch.zeros_like(half)
+        return torch.stack([torch.cos(half), zero, zero, torch.sin(half)], dim=-1)
+    half = np.asarray(yaw, dtype=np.float64) / 2
+    zero = np.zeros_like(half)
+    return np.stack([np.cos(half), zero, zero, np.sin(half)], axis=-1)
 
 
-def quat_to_yaw(q: Tensor) -> Tensor:
-    """Yaw (rotation about +z, radians) of quaternions [..., 4] (w, x, y, z) -> [...]."""
-    w, x, y, z = q.unbind(-1)
-    return torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+def yaw_from_quat_wxyz(q: _T) -> _T:
+    """Yaw (rotation about +z, radians, in (−π, π]) of quaternions [..., 4] (w, x, y, z) -> [...]: the heading
+    of the rotated x axis, atan2(R[1, 0], R[0, 0]). A Tensor for a Tensor, numpy for an array."""
+    lib = torch if isinstance(q, Tensor) else np
+    w, x, y, z = (q[..., i] for i in range(4))
+    r00, _, _, r10 = _rotation_entries(w, x, y, z)[:4]
+    return lib.arctan2(r10, r00)
 
 
 def make_transform(rotation: Tensor, translation: Tensor) -> Tensor:
-    """Homogeneous transforms from rotation [..., 3, 3] (or quaternion [..., 4]) and translation [..., 3]."""
+    """Homogeneous transforms [..., 4, 4] (Tensors) from rotation [..., 3, 3] (or quaternion [..., 4] (w, x, y, z))
+    and translation [..., 3] m."""
     if rotation.shape[-1] == 4 and rotation.dim() == translation.dim():
-        rotation = quat_to_rotmat(rotation)
+        rotation = rotation_from_quat_wxyz(rotation)
     out = torch.zeros(*translation.shape[:-1], 4, 4, dtype=translation.dtype, device=translation.device)
     out[..., :3, :3] = rotation
     out[..., :3, 3] = translation
@@ -162,7 +282,8 @@ def wrap_angle(a: Tensor) -> Tensor:
 
 
 __all__ = [
-    "quat_normalize", "quat_to_rotmat", "rotmat_to_quat", "quat_multiply", "yaw_to_quat", "quat_to_yaw",
-    "make_transform", "invert_transform", "transform_points", "project_points", "planar_pose_delta",
-    "wrap_angle",
+    "quat_normalize", "wxyz_from_xyzw", "xyzw_from_wxyz", "rotation_from_quat_wxyz", "rotation_from_quat_xyzw",
+    "pose_matrix_wxyz", "pose_matrix_xyzw", "quat_wxyz_from_rotation", "quat_multiply_wxyz", "quat_wxyz_from_yaw",
+    "yaw_from_quat_wxyz", "make_transform", "invert_transform", "transform_points", "project_points",
+    "planar_pose_delta", "wrap_angle",
 ]

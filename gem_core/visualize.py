@@ -11,6 +11,7 @@ import numpy as np
 
 from gem_core.classes import CLASS_COLORS, CLASS_NAMES, FREE
 from gem_core.config import GridConfig
+from gem_core.data.occ3d import dense_labels
 
 _PALETTE = np.array(CLASS_COLORS, dtype=np.uint8)
 _BACKGROUND = (24, 24, 24)
@@ -58,13 +59,7 @@ def bev_from_labels(labels: np.ndarray, grid: GridConfig, scale: int = 2, mask: 
 
 def bev_from_points(centres: np.ndarray, labels: np.ndarray, grid: GridConfig, scale: int = 2) -> np.ndarray:
     """Top-down picture from sparse occupied voxel centres [N, 3] m and their labels [N]."""
-    dense = np.full(grid.shape, FREE, dtype=np.int64)
-    if len(centres):
-        idx = np.floor((np.asarray(centres) - np.array(grid.origin)) / grid.voxel_size).astype(np.int64)
-        keep = np.all((idx >= 0) & (idx < np.array(grid.shape)), axis=1)
-        idx, lab = idx[keep], np.asarray(labels)[keep]
-        dense[idx[:, 0], idx[:, 1], idx[:, 2]] = lab
-    return bev_from_labels(dense, grid, scale)
+    return bev_from_labels(dense_labels(centres, labels, grid), grid, scale)
 
 
 def draw_gaussians(

@@ -27,6 +27,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from gem_core.classes import CLASS_COLORS, CLASS_NAMES, FREE
 from gem_core.data.images import ImageConfig, ResizeCrop, resize_crop_for
 from gem_core.gaussians import GaussianWorld
+from gem_core.geometry import pose_matrix_xyzw, quat_wxyz_from_yaw, xyzw_from_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_core.ingest.errors
 
 # --- time ------------------------------------------------------------------------------------------
@@ -145,23 +146,6 @@ def image_to_tensor(rgb: np.ndarray) -> torch.Tensor:
 # --- poses -----------------------------------------------------------------------------------------
 
 
-def pose_matrix(position: tuple[float, float, float], quat_xyzw: tuple[float, float, float, float]) -> np.ndarray:
-    """[4, 4] float64 rigid transform from a translation and an (x, y, z, w) quaternion (normalised here)."""
-    x, y, z, w = quat_xyzw
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not n > 1e-9:
-        raise ValueError(f"zero-length quaternion {quat_xyzw}")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    t = np.eye(4)
-    t[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    t[:3, 3] = position
-    return t
-
-
 def odometry_to_pose(msg: Odometry) -> np.ndarray:
     """odom -> base_link pose of an Odometry message as a [4, 4] float64 transform (base -> odom points).
 
@@ -173,7 +157,7 @@ def odometry_to_pose(msg: Odometry) -> np.ndarray:
     if not all(math.isfinite(v) for v in values):
         raise InputRejected(RejectReason.ODOM_NON_FINITE, f"odometry pose has non-finite values {values}")
     try:
-        return pose_matrix((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+        return pose_matrix_xyzw((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
     except ValueError as exc:
         raise InputRejected(RejectReason.ODOM_NON_FINITE, f"odometry orientation: {exc}") from exc
 
@@ -181,7 +165,7 @@ def odometry_to_pose(msg: Odometry) -> np.ndarray:
 def transform_to_matrix(transform) -> np.ndarray:  # geometry_msgs/Transform
     """geometry_msgs/Transform -> [4, 4] float64 (child -> parent points)."""
     tr, q = transform.translation, transform.rotation
-    return pose_matrix((tr.x, tr.y, tr.z), (q.x, q.y, q.z, q.w))
+    return pose_matrix_xyzw((tr.x, tr.y, tr.z), (q.x, q.y, q.z, q.w))
 
 
 def extrinsics_from_list(values: list[float] | tuple[float, ...], num_cameras: int) -> np.ndarray:
@@ -189,12 +173,8 @@ def extrinsics_from_list(values: list[float] | tuple[float, ...], num_cameras: i
     v = list(values)
     if len(v) != 7 * num_cameras:
         raise ValueError(f"camera extrinsics need 7 values per camera ({7 * num_cameras}), got {len(v)}")
-    return np.stack([pose_matrix(tuple(v[7 * i:7 * i + 3]), tuple(v[7 * i + 3:7 * i + 7]))  # type: ignore[arg-type]
+    return np.stack([pose_matrix_xyzw(v[7 * i:7 * i + 3], v[7 * i + 3:7 * i + 7])
                      for i in range(num_cameras)])
-
-
-def _yaw_to_xyzw(yaw: float) -> tuple[float, float, float, float]:
-    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
 # --- outputs ---------------------------------------------------------------------------------------
@@ -251,7 +231,7 @@ def pose_stamped(header: Header, x: float, y: float, yaw: float) -> PoseStamped:
     """A planar pose (x, y metres, yaw radians) as PoseStamped (z = 0)."""
     msg = PoseStamped(header=header)
     msg.pose.position.x, msg.pose.position.y = float(x), float(y)
-    qx, qy, qz, qw = _yaw_to_xyzw(float(yaw))
+    qx, qy, qz, qw = xyzw_from_wxyz(quat_wxyz_from_yaw(float(yaw))).tolist()
     msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z, msg.pose.orientation.w = qx, qy, qz, qw
     return msg
 
@@ -344,7 +324,7 @@ def gaussian_markers(header: Header, world: GaussianWorld, max_markers: int, min
 
 __all__ = [
     "RejectReason", "InputRejected", "stamp_to_ns", "ns_to_stamp", "decode_compressed_image", "decode_raw_image",
-    "camera_info_to_k", "image_to_tensor", "pose_matrix", "odometry_to_pose", "transform_to_matrix",
+    "camera_info_to_k", "image_to_tensor", "odometry_to_pose", "transform_to_matrix",
     "extrinsics_from_list", "OCCUPANCY_FIELDS", "occupancy_cloud", "read_occupancy_cloud", "pose_stamped",
     "plan_path", "gaussian_world_msg", "gaussian_markers",
 ]

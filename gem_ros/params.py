@@ -17,6 +17,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from gem_core.config import PRESETS, GridConfig, ModelConfig
+from gem_core.geometry import quat_wxyz_from_rotation, xyzw_from_wxyz
 
 CAMERA_CHANNELS: tuple[str, ...] = (
     "cam_front", "cam_front_right", "cam_front_left", "cam_back", "cam_back_left", "cam_back_right",
@@ -40,12 +41,12 @@ def _nominal_extrinsics() -> list[float]:
 
     Used only for cameras whose transform /tf_static does not provide.
     """
-    from gem_core.data.synth.rig import make_cameras, rotmat_to_quat_wxyz
+    from gem_core.data.synth.rig import make_cameras
 
     out: list[float] = []
     for cam in make_cameras(1600, 900):
-        w, x, y, z = rotmat_to_quat_wxyz(cam.cam_to_ego[:3, :3])
-        out += [float(v) for v in cam.cam_to_ego[:3, 3]] + [x, y, z, w]
+        out += [float(v) for v in cam.cam_to_ego[:3, 3]]
+        out += xyzw_from_wxyz(quat_wxyz_from_rotation(cam.cam_to_ego[:3, :3])).tolist()
     return out
 
 

@@ -50,6 +50,8 @@ import torch
 from gem_core import visualize as vis
 from gem_core.classes import DYNAMIC_CLASSES, FREE
 from gem_core.config import OCC3D_GRID, GridConfig
+from gem_core.data.occ3d import dense_ground_truth, dense_labels
+from gem_core.geometry import yaw_from_quat_wxyz
 from gem_core.metrics import OccupancyMetrics, confusion_matrix, geometry_iou, mean_iou
 
 REPO = Path(__file__).resolve().parents[1]
@@ -78,30 +80,6 @@ class DemoError(RuntimeError):
 
 
 # =============================================================================================== scoring
-def points_to_labels(xyz: np.ndarray, labels: np.ndarray, grid: GridConfig = OCC3D_GRID) -> np.ndarray:
-    """Dense [X, Y, Z] int64 labels (free = 17) from occupied voxel centres [P, 3] m and labels [P]."""
-    dense = np.full(grid.shape, FREE, dtype=np.int64)
-    if len(xyz):
-        idx = np.floor((np.asarray(xyz, np.float64) - np.array(grid.origin)) / grid.voxel_size).astype(np.int64)
-        keep = np.all((idx >= 0) & (idx < np.array(grid.shape)), axis=1)
-        idx = idx[keep]
-        dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.asarray(labels)[keep]
-    return dense
-
-
-def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray]:
-    """(labels [X, Y, Z] int64, camera mask [X, Y, Z] bool) of an ``/occ3d/ground_truth`` cloud.
-
-    Args:
-        points: structured array with x, y, z, label, visible (``bags.messages.parse_pointcloud2``); the
-            converter lists every occupied voxel and every camera-visible one; the rest is free, unseen.
-    """
-    xyz = np.stack([points["x"], points["y"], points["z"]], 1)
-    sem = points_to_labels(xyz, points["label"], grid)
-    visible = points_to_labels(xyz, points["visible"].astype(np.int64), grid)
-    return sem, visible == 1
-
-
 def score_pair(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
     """(geometry IoU, mIoU) of one forecast against its ground truth, counting the voxels in ``mask``."""
     conf = confusion_matrix(torch.from_numpy(pred), torch.from_numpy(gt), torch.from_numpy(mask))
@@ -164,7 +142,7 @@ def score_forecasts(forecasts: Sequence[Forecast], truth: dict[int, tuple[np.nda
             if h in fc.coverage:  # only where the published grid reaches (copy-last scored on the same voxels)
                 mask = mask & fc.coverage[h]
             g, m = torch.from_numpy(gt), torch.from_numpy(mask)
-            model.update(torch.from_numpy(points_to_labels(xyz, labels, grid)), g, m, step=i)
+            model.update(torch.from_numpy(dense_labels(xyz, labels, grid)), g, m, step=i)
             if now is not None:
                 copy_last.update(torch.from_numpy(truth[now][0]), g, m, step=i)
             pairs[i] += 1
@@ -249,12 +227,6 @@ def forecast_picture(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, t: floa
     return vis.caption(body, head), iou, miou
 
 
-def quat_yaw(quats_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation about z (rad) of (w, x, y, z) quaternions [Q, 4]."""
-    w, x, y, z = (quats_wxyz[:, i] for i in range(4))
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
 def gaussians_picture(world: dict[str, np.ndarray], background: np.ndarray | None, grid: GridConfig = OCC3D_GRID,
                       scale: int = 3, max_primitives: int = 400, min_opacity: float = 0.1,
                       half_extent: float | None = 24.0) -> np.ndarray:
@@ -291,7 +263,7 @@ def gaussians_picture(world: dict[str, np.ndarray], background: np.ndarray | Non
     order = order[np.lexsort((-opacity[order], ~dynamic))][:max_primitives]
     labels = all_labels[order]
     velocity = world["alpha"][order, None] * world["vel_dyn"][order]
-    vis.draw_gaussians(img, world["means"][order], world["scales"][order], quat_yaw(world["rotations"][order]),
+    vis.draw_gaussians(img, world["means"][order], world["scales"][order], yaw_from_quat_wxyz(world["rotations"][order]),
                        labels, velocity, grid, scale)
     vis.draw_path(img, np.zeros((0, 2)), grid, scale)
     moving = int((np.hypot(velocity[:, 0], velocity[:, 1]) > 0.3).sum())
@@ -856,7 +828,7 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
         scored_fc = in_gt_frame[pick.observation_ns]
         if h not in scored_fc.clouds:
             continue
-        pred = points_to_labels(*scored_fc.clouds[h])
+        pred = dense_labels(*scored_fc.clouds[h])
         if h in scored_fc.coverage:
             mask = mask & scored_fc.coverage[h]
         img, _, _ = forecast_picture(pred, gt, mask, h, title=f"(observation at {obs_s:.1f} s of the bag)")
@@ -873,7 +845,7 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
             l2_all.append(plan_l2(fc.plan[1:], tp))
     if pick.plan is not None and HORIZONS[-1] in pick.clouds:
         tp = true_path(odom, pick.observation_ns, [0.5 * (k + 1) for k in range(len(pick.plan) - 1)])
-        img = plan_picture(points_to_labels(*pick.clouds[HORIZONS[-1]]), pick.plan[1:], tp, HORIZONS[-1],
+        img = plan_picture(dense_labels(*pick.clouds[HORIZONS[-1]]), pick.plan[1:], tp, HORIZONS[-1],
                            l2=plan_l2(pick.plan[1:], tp) if tp is not None else ())
         save_png(out / "plan.png", img)
     if queries:

@@ -14,12 +14,12 @@ from rosbags.highlevel import AnyReader
 from bags import messages as m
 from bags.convert_nuscenes import main as convert_main
 from bags.ego_motion import ego_track
-from bags.infer import dense_ground_truth
 from bags.topics import (CAMERA_CHANNELS, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, TF_TOPIC,
                          camera_info_topic, compressed_image_topic, raw_image_topic)
 from bags.typestore import bag_typestore
 from gem_core.data.nuscenes import NuScenesTables
-from gem_core.data.occ3d import load_labels, voxel_centres
+from gem_core.data.occ3d import dense_ground_truth, load_labels, voxel_centres
+from gem_core.geometry import pose_matrix_wxyz
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 
 
@@ -116,7 +116,7 @@ def test_static_transforms_equal_calibrated_sensor(dataset: Path, compressed_bag
         channel = tables.get("sensor", cs["sensor_token"])["channel"].lower()
         frame = f"{channel}_optical_frame" if channel in cams else channel
         assert by_child[channel].header.frame_id == "base_link"
-        expected = m.pose_matrix(cs["translation"], np.asarray(cs["rotation"]) / np.linalg.norm(cs["rotation"]))
+        expected = pose_matrix_wxyz(cs["translation"], cs["rotation"])
         np.testing.assert_allclose(tree.lookup("base_link", frame), expected, atol=1e-9)
         if channel in cams:
             assert by_child[frame].header.frame_id == channel

@@ -12,6 +12,7 @@ import pytest
 
 from gem_core.classes import CLASS_COLORS, CLASS_INDEX, FREE
 from gem_core.config import GridConfig
+from gem_core.data.occ3d import dense_ground_truth, dense_labels
 from gem_tools import demo
 from gem_ros.params import PARAMETERS, resolve_checkpoint, validate
 
@@ -32,7 +33,7 @@ def car_scene(i0: int) -> np.ndarray:
     return labels
 
 
-def test_points_to_labels_and_dense_ground_truth_round_trip():
+def test_dense_labels_and_dense_ground_truth_round_trip():
     labels = car_scene(30)
     mask = np.zeros(GRID.shape, bool)
     mask[20:, :, :] = True
@@ -43,11 +44,13 @@ def test_points_to_labels_and_dense_ground_truth_round_trip():
     pts["x"], pts["y"], pts["z"] = xyz.T
     pts["label"] = labels[keep]
     pts["visible"] = mask[keep]
-    sem, vis_mask = demo.dense_ground_truth(pts, GRID)
+    sem, vis_mask = dense_ground_truth(pts, GRID)
+    assert sem.dtype == np.uint8 and vis_mask.dtype == bool  # Occ3D's semantics and mask_camera dtypes
     np.testing.assert_array_equal(sem, labels)
     np.testing.assert_array_equal(vis_mask, mask)
     # points outside the grid are ignored
-    assert (demo.points_to_labels(np.array([[100.0, 0, 0]]), np.array([CAR]), GRID) == FREE).all()
+    assert (dense_labels(np.array([[100.0, 0, 0]]), np.array([CAR]), GRID) == FREE).all()
+    np.testing.assert_array_equal(dense_labels(xyz, labels[keep], GRID), np.where(keep, labels, FREE))
 
 
 def test_score_pair_known_values():

@@ -9,7 +9,7 @@ from torch.testing import assert_close
 from gem_core.gaussians import (
     FullGaussianWorld, GaussianWorld, SlicedGaussians, condition_on_time, rotation_4d, structured_joint_gaussian,
 )
-from gem_core.geometry import quat_to_rotmat
+from gem_core.geometry import rotation_from_quat_wxyz
 
 F64 = torch.float64
 
@@ -42,7 +42,7 @@ def test_properties_and_shapes():
     assert (w.batch_size, w.num_gaussians) == (2, 5)
     assert_close(w.velocity, w.vel_ego + w.alpha[..., None] * w.vel_dyn)
     assert_close(w.class_probs.sum(-1), torch.ones(2, 5, dtype=F64))
-    r = quat_to_rotmat(w.quats)
+    r = rotation_from_quat_wxyz(w.quats)
     expected = r @ torch.diag_embed(w.scales ** 2) @ r.transpose(-1, -2)
     assert_close(w.covariance, expected)
 
@@ -90,7 +90,7 @@ def test_rotation_4d_orthonormal_and_block_diagonal_for_conjugate_pair():
     assert_close(r4 @ r4.transpose(-1, -2), torch.eye(4, dtype=F64).expand(6, 4, 4))
     conj = ql * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=F64)
     r4 = rotation_4d(ql, conj)
-    assert_close(r4[:, :3, :3], quat_to_rotmat(ql))
+    assert_close(r4[:, :3, :3], rotation_from_quat_wxyz(ql))
     assert_close(r4[:, 3, 3], torch.ones(6, dtype=F64))
     assert_close(r4[:, :3, 3], torch.zeros(6, 3, dtype=F64))
 

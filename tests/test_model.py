@@ -12,7 +12,7 @@ import torch
 from gem_core.backbone import FrameFeatures, ResNet, _cpu_has, encoder_inference_dtype
 from gem_core.classes import DYNAMIC_CLASSES
 from gem_core.config import PAPER, SMALL
-from gem_core.geometry import invert_transform, make_transform, transform_points, yaw_to_quat
+from gem_core.geometry import invert_transform, make_transform, quat_wxyz_from_yaw, transform_points
 from gem_core.heads import dynamic_weight, ego_induced_velocity, plan_pose_at
 from gem_core.model import GEM, GEMInput
 from gem_core.refiner import project_to_frame, sample_image_features, sample_image_features_reference
@@ -256,7 +256,7 @@ def test_ego_induced_velocity_matches_rigid_motion() -> None:
     dt = 1e-5
     # Ego pose after dt (in the current ego frame), first order in dt.
     yaw = motion[:, 2] * dt
-    pose = make_transform(yaw_to_quat(yaw), torch.cat([motion[:, :2] * dt, torch.zeros(1, 1, dtype=torch.float64)], -1))
+    pose = make_transform(quat_wxyz_from_yaw(yaw), torch.cat([motion[:, :2] * dt, torch.zeros(1, 1, dtype=torch.float64)], -1))
     moved = transform_points(invert_transform(pose), points)
     expected = (moved - points) / dt
     got = ego_induced_velocity(points, motion)

@@ -9,15 +9,14 @@ import signal
 import time
 
 import numpy as np
-import torch
 from diagnostic_msgs.msg import DiagnosticStatus
 from nav_msgs.msg import Path
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 
-from gem_core.geometry import rotmat_to_quat
-from gem_ros.conversions import ns_to_stamp, pose_matrix
+from gem_core.geometry import pose_matrix_xyzw, quat_wxyz_from_rotation
+from gem_ros.conversions import ns_to_stamp
 from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
 from gem_ros.params import CAMERA_CHANNELS, PARAMETERS
 from gem_core.ingest.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ
@@ -51,9 +50,8 @@ def publish_rep103_tf_static(probe: GraphProbe, stamp_ns: int) -> None:
     ext = np.array(PARAMETERS["camera_extrinsics"][0]).reshape(-1, 7)
     transforms = []
     for c, (x, y, z, qx, qy, qz, qw) in zip(CAMERA_CHANNELS, ext):
-        optical = pose_matrix((x, y, z), (qx, qy, qz, qw))
-        body = torch.from_numpy(optical[:3, :3] @ OPTICAL_IN_BODY.T)
-        bw, bx, by, bz = rotmat_to_quat(body).tolist()
+        optical = pose_matrix_xyzw((x, y, z), (qx, qy, qz, qw))
+        bw, bx, by, bz = quat_wxyz_from_rotation(optical[:3, :3] @ OPTICAL_IN_BODY.T).tolist()
         for parent, child, t, (w, qx_, qy_, qz_) in (
                 ("base_link", c, (x, y, z), (bw, bx, by, bz)),
                 (c, f"{c}_optical_frame", (0.0, 0.0, 0.0), OPTICAL_IN_BODY_WXYZ)):

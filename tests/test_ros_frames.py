@@ -19,9 +19,10 @@ from sensor_msgs.msg import PointCloud2
 
 from gem_core.classes import DYNAMIC_CLASSES, FREE
 from gem_core.config import OCC3D_GRID
+from gem_core.data.occ3d import dense_labels
 from gem_msgs.srv import QueryOccupancy
 from gem_ros.conversions import odometry_to_pose, read_occupancy_cloud, stamp_to_ns
-from gem_tools.demo import points_to_labels, read_ground_truth
+from gem_tools.demo import read_ground_truth
 from gem_tools.harness import REPO, GraphProbe, NodeProcess, private_domain_id
 from gem_ros.params import CAMERA_CHANNELS, shipped_checkpoint
 
@@ -136,7 +137,7 @@ def test_forecast_cloud_matches_the_ground_truth_of_its_header(forecast_run):
     for stamp, cloud in clouds.items():
         assert cloud.header.frame_id == "base_link"
         pts = read_occupancy_cloud(cloud)
-        pred = points_to_labels(pts["xyz"], pts["label"], OCC3D_GRID)
+        pred = dense_labels(pts["xyz"], pts["label"], OCC3D_GRID)
         for k in offsets:
             labels, mask = truth[stamp + k * NS // 2]
             masked[k].append(static_miou(pred, labels, mask))

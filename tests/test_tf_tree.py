@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
-from gem_core.geometry import quat_to_rotmat
+from gem_core.geometry import rotation_from_quat_wxyz
 from gem_core.ingest.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ, StaticTransforms, optical_frame
 
 
 def test_optical_in_body_is_rep_103():
-    r = quat_to_rotmat(torch.tensor(OPTICAL_IN_BODY_WXYZ, dtype=torch.float64)).numpy()
+    r = rotation_from_quat_wxyz(OPTICAL_IN_BODY_WXYZ)
     np.testing.assert_allclose(r, OPTICAL_IN_BODY, atol=1e-12)
     # optical z (viewing direction) = body x (forward); optical x (right) = body -y; optical y (down) = body -z
     np.testing.assert_allclose(OPTICAL_IN_BODY @ [0, 0, 1], [1, 0, 0])

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gem_core.data.nuscenes import LIDAR_CHANNEL, NuScenesFormatError, NuScenesTables, pose_matrix
+from gem_core.data.nuscenes import LIDAR_CHANNEL, NuScenesFormatError, NuScenesTables
+from gem_core.geometry import pose_matrix_wxyz
 
 # Categories counted as agents by the box-based collision metric (OccWorld / ST-P3: vehicles and pedestrians).
 AGENT_CATEGORY_PREFIXES: tuple[str, ...] = ("vehicle.", "human.pedestrian.")
@@ -156,7 +157,7 @@ class KeyframeIndex:
                         category = tables.get("category", inst["category_token"])["name"]
                         if not category.startswith(AGENT_CATEGORY_PREFIXES):
                             continue
-                        m = pose_matrix(ann["translation"], ann["rotation"])
+                        m = pose_matrix_wxyz(ann["translation"], ann["rotation"])
                         w, length = float(ann["size"][0]), float(ann["size"][1])
                         rows.append((m[0, 3], m[1, 3], np.arctan2(m[1, 0], m[0, 0]), length, w))
                     box_rows.append(np.asarray(rows, dtype=np.float64).reshape(-1, 5))

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from gem_core.data.paths import UnsafePathError, path_inside
+from gem_core.geometry import pose_matrix_wxyz
 
 CAMERA_CHANNELS: tuple[str, ...] = (
     "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
@@ -44,24 +45,6 @@ _REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
 
 class NuScenesFormatError(ValueError):
     """A nuScenes table or file does not follow the schema; the message names the file and field."""
-
-
-def quat_wxyz_to_rotmat(q: Any) -> np.ndarray:
-    """Rotation matrix [3, 3] float64 from a quaternion (w, x, y, z) (normalised here)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def pose_matrix(translation: Any, rotation_wxyz: Any) -> np.ndarray:
-    """Homogeneous transform [4, 4] float64 from a nuScenes (translation, rotation) record."""
-    out = np.eye(4)
-    out[:3, :3] = quat_wxyz_to_rotmat(rotation_wxyz)
-    out[:3, 3] = np.asarray(translation, dtype=np.float64)
-    return out
 
 
 class NuScenesTables:
@@ -212,12 +195,12 @@ class NuScenesTables:
     def ego_pose_matrix(self, sd_token: str) -> np.ndarray:
         """[4, 4] float64 ego body -> global at a sample_data's timestamp."""
         pose = self.get("ego_pose", self.get("sample_data", sd_token)["ego_pose_token"])
-        return pose_matrix(pose["translation"], pose["rotation"])
+        return pose_matrix_wxyz(pose["translation"], pose["rotation"])
 
     def sensor_to_ego_matrix(self, sd_token: str) -> np.ndarray:
         """[4, 4] float64 sensor -> ego body of a sample_data's calibrated sensor."""
         cs = self.get("calibrated_sensor", self.get("sample_data", sd_token)["calibrated_sensor_token"])
-        return pose_matrix(cs["translation"], cs["rotation"])
+        return pose_matrix_wxyz(cs["translation"], cs["rotation"])
 
     def camera_intrinsic(self, sd_token: str) -> np.ndarray:
         """[3, 3] float64 camera matrix K (pixels of the stored image)."""
@@ -242,6 +225,5 @@ class NuScenesTables:
 
 
 __all__ = [
-    "CAMERA_CHANNELS", "LIDAR_CHANNEL", "NuScenesTables", "NuScenesFormatError", "pose_matrix",
-    "quat_wxyz_to_rotmat", "REQUIRED_TABLES",
+    "CAMERA_CHANNELS", "LIDAR_CHANNEL", "NuScenesTables", "NuScenesFormatError", "REQUIRED_TABLES",
 ]

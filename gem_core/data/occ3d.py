@@ -221,6 +221,59 @@ def voxel_centres(grid: GridConfig = OCC3D_GRID) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
 
 
+def voxel_indices(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """Which voxel holds each point.
+
+    Args:
+        points: [P, 3] m in the grid's frame (ego frame).
+
+    Returns:
+        (index [P, 3] int64 (i, j, k), inside [P] bool: the index lies in the grid).
+    """
+    xyz = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    idx = np.floor((xyz - np.array(grid.origin)) / grid.voxel_size).astype(np.int64)
+    return idx, np.all((idx >= 0) & (idx < np.array(grid.shape)), axis=1)
+
+
+def dense_labels(centres: np.ndarray, labels: np.ndarray, grid: GridConfig = OCC3D_GRID) -> np.ndarray:
+    """Dense labels from a sparse list of voxels (a cloud of voxel centres, as gem_node and gem-bag-infer
+    publish them).
+
+    Args:
+        centres: [P, 3] m in the grid's frame; points outside the grid are dropped.
+        labels: [P] class indices in [0, NUM_CLASSES) (any integer dtype).
+        grid: the voxel grid.
+
+    Returns:
+        [X, Y, Z] uint8 (Occ3D's dtype), FREE where no point landed.
+    """
+    dense = np.full(grid.shape, FREE, dtype=np.uint8)
+    idx, inside = voxel_indices(centres, grid)
+    i, j, k = idx[inside].T
+    dense[i, j, k] = np.asarray(labels).reshape(-1)[inside]
+    return dense
+
+
+def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """(semantics [X, Y, Z] uint8, camera mask [X, Y, Z] bool) of an ``/occ3d/ground_truth`` cloud: the
+    ``semantics`` and ``mask_camera`` of :class:`Occ3DLabels`, in the same dtypes.
+
+    Args:
+        points: [P] structured array with fields x, y, z (float, m, ego frame at the cloud's stamp), label
+            (class index) and visible (0/1): every occupied voxel and every camera-visible one, as the
+            converter writes it (``bags.messages.parse_pointcloud2`` reads it so). Voxels not listed are free
+            and not camera-visible; points outside ``grid`` are dropped.
+        grid: the voxel grid of the cloud.
+    """
+    idx, inside = voxel_indices(np.stack([points["x"], points["y"], points["z"]], 1), grid)
+    i, j, k = idx[inside].T
+    semantics = np.full(grid.shape, FREE, dtype=np.uint8)
+    semantics[i, j, k] = points["label"][inside]
+    mask = np.zeros(grid.shape, dtype=bool)
+    mask[i, j, k] = points["visible"][inside].astype(bool)
+    return semantics, mask
+
+
 def empty_labels(grid: GridConfig = OCC3D_GRID) -> Occ3DLabels:
     """All-free, unobserved labels."""
     return Occ3DLabels(np.full(grid.shape, FREE, np.uint8), np.zeros(grid.shape, bool), np.zeros(grid.shape, bool))
@@ -256,6 +309,6 @@ def _splits_of(ann: object, path: Path) -> dict[str, list[str]]:
 
 __all__ = [
     "LABEL_KEYS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
-    "voxel_centres", "empty_labels", "load_annotation_splits", "load_annotations", "Occ3DAnnotations",
+    "voxel_centres", "voxel_indices", "dense_labels", "dense_ground_truth", "empty_labels", "load_annotation_splits", "load_annotations", "Occ3DAnnotations",
     "resolve_gt_path", "Occ3DLocator",
 ]

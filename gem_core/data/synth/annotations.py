@@ -33,7 +33,8 @@ import numpy as np
 
 from gem_core.classes import CLASS_INDEX
 from gem_core.data.synth.primitives import GROUND_RESOLUTION, GroundMap
-from gem_core.data.synth.rig import rotmat_to_quat_wxyz, rotz
+from gem_core.data.synth.rig import rotz
+from gem_core.geometry import quat_wxyz_from_rotation
 
 ANNOTATION_RANGE = 60.0   # m, ego-centre to box-centre distance of annotated boxes
 MAP_RESOLUTION = 0.1      # m per pixel of the map PNG (the devkit's default)
@@ -224,7 +225,7 @@ def box_record_fields(box: KeyframeBox, offset: np.ndarray) -> dict[str, Any]:
     """``translation``, ``size`` [w, l, h] and ``rotation`` of a sample_annotation (global frame)."""
     return {"translation": [float(box.centre[0] + offset[0]), float(box.centre[1] + offset[1]), float(box.centre[2])],
             "size": [float(box.size[1]), float(box.size[0]), float(box.size[2])],
-            "rotation": rotmat_to_quat_wxyz(rotz(box.yaw))}
+            "rotation": quat_wxyz_from_rotation(rotz(box.yaw)).tolist()}
 
 
 __all__ = [

@@ -32,27 +32,6 @@ def rotz(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def rotmat_to_quat_wxyz(r: np.ndarray) -> list[float]:
-    """Quaternion (w, x, y, z), w ≥ 0, of a rotation matrix [3, 3] (Shepperd's method)."""
-    m = r
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    q = q / np.linalg.norm(q)
-    return (q if q[0] >= 0 else -q).tolist()
-
-
 @dataclass(frozen=True)
 class Camera:
     """A pinhole camera on the ego body.
@@ -113,4 +92,4 @@ def make_lidar(rings: int = 32, azimuths: int = 720, max_range: float = 70.0) ->
     return Lidar(sensor_to_ego=t, elevations=elev, azimuths=azimuths, max_range=max_range)
 
 
-__all__ = ["Camera", "Lidar", "make_cameras", "make_lidar", "rotz", "rotmat_to_quat_wxyz"]
+__all__ = ["Camera", "Lidar", "make_cameras", "make_lidar", "rotz"]

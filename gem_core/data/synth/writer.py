@@ -41,7 +41,8 @@ from gem_core.data.occ3d import save_labels
 from gem_core.data.synth.annotations import (box_record_fields, dataset_tables, keyframe_boxes, map_png,
                                              points_in_box, visibility_token, visible_fraction, LABEL_CATEGORY)
 from gem_core.data.splits import deterministic_split
-from gem_core.data.synth.rig import rotmat_to_quat_wxyz, rotz
+from gem_core.data.synth.rig import rotz
+from gem_core.geometry import quat_wxyz_from_rotation
 from gem_core.data.synth.world import SynthConfig, SynthScene
 
 DEFAULT_VERSION = "v1.0-synth"
@@ -68,7 +69,8 @@ def scene_name(index: int) -> str:
 
 def _pose_record(token: str, timestamp: int, xyyaw: np.ndarray, offset: np.ndarray) -> dict[str, Any]:
     """An ego_pose record from a world pose (x, y, yaw); global = world + offset."""
-    return {"token": token, "timestamp": int(timestamp), "rotation": rotmat_to_quat_wxyz(rotz(float(xyyaw[2]))),
+    return {"token": token, "timestamp": int(timestamp),
+            "rotation": quat_wxyz_from_rotation(rotz(float(xyyaw[2]))).tolist(),
             "translation": [float(xyyaw[0] + offset[0]), float(xyyaw[1] + offset[1]), 0.0]}
 
 
@@ -115,13 +117,15 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
         cs_tokens[cam.channel] = tok
         tables["calibrated_sensor"].append({
             "token": tok, "sensor_token": make_token(dataset_seed, "sensor", cam.channel),
-            "translation": cam.cam_to_ego[:3, 3].tolist(), "rotation": rotmat_to_quat_wxyz(cam.cam_to_ego[:3, :3]),
+            "translation": cam.cam_to_ego[:3, 3].tolist(),
+            "rotation": quat_wxyz_from_rotation(cam.cam_to_ego[:3, :3]).tolist(),
             "camera_intrinsic": cam.intrinsic.tolist()})
     lid = sensors.lidar
     cs_tokens[LIDAR_CHANNEL] = make_token(dataset_seed, name, "calibrated_sensor", LIDAR_CHANNEL)
     tables["calibrated_sensor"].append({
         "token": cs_tokens[LIDAR_CHANNEL], "sensor_token": make_token(dataset_seed, "sensor", LIDAR_CHANNEL),
-        "translation": lid.sensor_to_ego[:3, 3].tolist(), "rotation": rotmat_to_quat_wxyz(lid.sensor_to_ego[:3, :3]),
+        "translation": lid.sensor_to_ego[:3, 3].tolist(),
+        "rotation": quat_wxyz_from_rotation(lid.sensor_to_ego[:3, :3]).tolist(),
         "camera_intrinsic": []})
 
     # Boxes: one instance per annotated object, its annotations linked in keyframe order.
@@ -202,7 +206,7 @@ def write_scene(out: Path, index: int, dataset_seed: int, config: SynthConfig, s
                 "img_path": f"samples/{cam.channel}/{name}__{cam.channel}__{ts}.jpg",
                 "intrinsic": cam.intrinsic.tolist(),
                 "extrinsic": {"translation": cam.cam_to_ego[:3, 3].tolist(),
-                              "rotation": rotmat_to_quat_wxyz(cam.cam_to_ego[:3, :3])},
+                              "rotation": quat_wxyz_from_rotation(cam.cam_to_ego[:3, :3]).tolist()},
                 "ego_pose": {"translation": ego_rec["translation"], "rotation": ego_rec["rotation"]}}
                 for cam in sensors.cameras},
             "gt_path": gt_rel, "prev": sample_tokens[k - 1] if k else "",
