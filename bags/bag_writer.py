@@ -17,7 +17,7 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
 from bags.messages import serialize
-from bags.topics import TF_STATIC_TOPIC
+from gem_ros.topics import TF_STATIC_TOPIC
 from gem_core.data.paths import UnsafePathError, safe_component
 from bags.typestore import bag_typestore
 

@@ -38,9 +38,10 @@ from tqdm import tqdm
 from bags import messages as m
 from bags.bag_writer import STORAGE_PLUGINS, AtomicBagWriter
 from bags.nuscenes_scene import SceneStreams, SensorFrame, gather_scene
-from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, LIDAR_CHANNEL, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_FRAME,
-                         ODOM_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
-                         optical_frame_id, raw_image_topic)
+from gem_core.sensors import CAMERA_CHANNELS, LIDAR_CHANNEL
+from gem_ros.topics import (BASE_FRAME, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_FRAME, ODOM_TOPIC, TF_STATIC_TOPIC,
+                            TF_TOPIC, camera_info_topic, compressed_image_topic, frame_id, optical_frame_id,
+                            raw_image_topic)
 from gem_core.classes import FREE
 from gem_core.geometry import quat_wxyz_from_rotation, rotation_from_quat_wxyz
 from gem_core.ingest.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ

@@ -40,15 +40,16 @@ from tqdm import tqdm
 from bags import messages as m
 from bags.bag_reader import bag_messages, deserialize, open_bag
 from bags.bag_writer import AtomicBagWriter
-from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
-                         ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
-                         occupancy_topic, optical_frame_id, raw_image_topic)
+from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, gem_occupancy_topic
+from gem_core.sensors import CAMERA_CHANNELS
+from gem_ros.topics import (BASE_FRAME, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic,
+                            compressed_image_topic, frame_id, optical_frame_id, raw_image_topic)
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype
 from gem_core.classes import CLASS_NAMES, FREE
-from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
+from gem_core.config import FORECAST_HORIZONS, OCC3D_GRID, PRESETS, GridConfig, ModelConfig
 from gem_core.data.images import ImageConfig, resize_crop_for
 from gem_core.geometry import pose_matrix_wxyz
-from gem_core.data.occ3d import Occ3DLocator, dense_ground_truth, load_labels
+from gem_core.data.occ3d import GT_MATCH_NS, Occ3DLocator, dense_ground_truth, load_labels
 from gem_core.gaussians import GaussianWorld, SlicedGaussians
 from gem_core.heads import plan_pose_at
 from gem_core.ingest.errors import InputRejected, RejectReason
@@ -56,17 +57,18 @@ from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, SyncedFrame
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_core.ingest.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
+from gem_ros.params import NODE_DEFAULTS
 
-EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
-GT_MATCH_NS = 100_000_000
+EVAL_STEPS = len(FORECAST_HORIZONS)  # future keyframes 0.5 ... 3 s, the forecasting protocol
 
-# gem_node's defaults (gem_ros/params.py, which needs rclpy; tests/test_bags_infer.py checks they agree)
-SYNC_TOLERANCE = 0.05       # s: the camera stamps of a synchronised frame span at most this
-HISTORY_LENGTH = 2.0        # s of frames kept
-HISTORY_TOLERANCE = 0.1     # s: a history frame may be this far from its ideal time
-ODOM_TOLERANCE = 0.25       # s: a frame needs an odometry sample this near
-TIME_JUMP_THRESHOLD = 1.0   # s: a stamp this far behind the newest one seen resets the history (a looped bag)
-ODOM_LIMITS = OdometryLimits()  # odom_max_position, odom_max_speed, odom_max_yaw_rate, odom_relocalise_after
+# gem_node's ingestion defaults (gem_ros.params, ROS-free), so that bag and node take the same frames
+SYNC_TOLERANCE = NODE_DEFAULTS.sync_tolerance            # s: the camera stamps of a synchronised frame span
+HISTORY_LENGTH = NODE_DEFAULTS.history_length            # s of frames kept
+HISTORY_TOLERANCE = NODE_DEFAULTS.history_tolerance      # s: a history frame's distance from its ideal time
+ODOM_TOLERANCE = NODE_DEFAULTS.odom_tolerance            # s: a frame needs an odometry sample this near
+TIME_JUMP_THRESHOLD = NODE_DEFAULTS.time_jump_threshold  # s behind the newest stamp: a looped bag, reset
+ODOM_LIMITS = OdometryLimits(NODE_DEFAULTS.odom_max_position, NODE_DEFAULTS.odom_max_speed,
+                             NODE_DEFAULTS.odom_max_yaw_rate, NODE_DEFAULTS.odom_relocalise_after)
 
 
 class BagInputError(ValueError):
@@ -348,7 +350,7 @@ def world_arrays(world: Any) -> dict[str, np.ndarray]:
 class InferOptions:
     """Attributes: horizons (s), min_probability (occupancy threshold), device, max_inferences (0 = all)."""
 
-    horizons: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    horizons: tuple[float, ...] = FORECAST_HORIZONS
     min_probability: float = 0.5
     device: str = "cpu"
     max_inferences: int = 0
@@ -474,7 +476,7 @@ def run_inference(bag: Path, out_dir: Path, model: torch.nn.Module, cfg: ModelCo
                         pose = plan_pose_at(out.waypoints, float(horizon), dt=cfg.frame_dt)[0].tolist()
                         xyz = transform_points(planar_pose_matrix(*pose), xyz)
                     pts = m.occupancy_points(xyz, labels[sel], probability=prob[sel])
-                    writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
+                    writer.write(gem_occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
                 waypoints = out.waypoints[0].detach().cpu().numpy()
                 dt_ns = int(round(cfg.frame_dt * 1e9))
                 writer.write(GEM_PLAN_TOPIC, now, m.path(now, BASE_FRAME, waypoints,
@@ -520,7 +522,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="GEM checkpoint; without one a randomly initialised model runs "
                                                    "(pipeline check only)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="SMALL", help="model preset (default %(default)s)")
-    p.add_argument("--horizons", type=float, nargs="+", default=[0.5, 1.0, 1.5, 2.0, 2.5, 3.0], metavar="S",
+    p.add_argument("--horizons", type=float, nargs="+", default=list(FORECAST_HORIZONS), metavar="S",
                    help="forecast times to publish, s")
     p.add_argument("--min-probability", type=float, default=0.5, help="occupancy threshold of the clouds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from bags.ego_motion import EgoTrack, ego_track
-from bags.topics import CAMERA_CHANNELS, LIDAR_CHANNEL
+from gem_core.sensors import CAMERA_CHANNELS, LIDAR_CHANNEL
 from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
 from gem_core.data.occ3d import Occ3DLocator
 from gem_core.data.paths import UnsafePathError, safe_component

@@ -35,7 +35,8 @@ from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
-from bags.topics import CLOCK_TOPIC, COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, POINTCLOUD2_TYPE, TF_STATIC_TOPIC
+from bags.topics import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, POINTCLOUD2_TYPE
+from gem_ros.topics import CLOCK_TOPIC, TF_STATIC_TOPIC
 from bags.bag_reader import bag_messages, open_bag
 from bags.typestore import is_known_msgtype
 

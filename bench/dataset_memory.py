@@ -39,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from gem_core.data.nuscenes import CAMERA_CHANNELS, LIDAR_CHANNEL  # noqa: E402
+from gem_core.sensors import CAMERA_CHANNELS, LIDAR_CHANNEL  # noqa: E402
 
 TRAINVAL = {"scene": 850, "sample": 34_149, "sample_data": 2_631_083, "ego_pose": 2_631_083,
             "sample_annotation": 1_166_187, "instance": 64_386, "calibrated_sensor": 10_200, "log": 68}

@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gem_core.machine import machine_info  # noqa: E402
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype  # noqa: E402
-from gem_core.config import PRESETS, ModelConfig  # noqa: E402
+from gem_core.config import FORECAST_HORIZONS, PRESETS, ModelConfig  # noqa: E402
 from gem_core.model import GEM, GEMInput  # noqa: E402
 
 
@@ -116,7 +116,7 @@ def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int
                          "peak_mb": _peak_mb(device), "params": params})
 
             def six_horizons() -> None:
-                for t in (0.5, 1.0, 1.5, 2.0, 2.5, 3.0):
+                for t in FORECAST_HORIZONS:
                     splat_sparse(world.slice_at(t), cfg.grid)
 
             rows.append({"name": "splat_6_horizons", "preset": name, "device": str(device),

@@ -33,10 +33,11 @@ import time
 from gem_msgs.srv import QueryOccupancy
 from sensor_msgs.msg import PointCloud2
 
+from gem_core.config import FORECAST_HORIZONS
+from gem_core.ingest.sync import NS
 from gem_core.machine import machine_info
+from gem_ros.topics import occupancy_topic
 from gem_tools.harness import GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
-
-NS = 1_000_000_000
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     for extra in args.param:
         ros_args += ["-p", extra]
     domain = private_domain_id()
-    horizons = [f"/gem_node/occupancy/t{ms:04d}ms" for ms in (500, 1000, 1500, 2000, 2500, 3000)]
+    horizons = [occupancy_topic(h, "/gem_node") for h in FORECAST_HORIZONS]
     rig = SyntheticCameras(width=args.source[1], height=args.source[0])
     rng = random.Random(0)
 

@@ -24,12 +24,12 @@ import time
 import torch
 
 from gem_core.machine import machine_info
-from gem_core.config import OCC3D_GRID
+from gem_core.config import FORECAST_HORIZONS, OCC3D_GRID
 from gem_core.gaussians import GaussianWorld
 from gem_core.splat import splat_sparse, splat_to_voxels
 
 SPARSE_CASES = ((2048, 2.0), (25600, 1.0))  # (Q, largest scale in m)
-SPARSE_TIMES = {"1.5": [1.5], "0.5:3.0x6": [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]}
+SPARSE_TIMES = {"1.5": [1.5], "0.5:3.0x6": list(FORECAST_HORIZONS)}
 PARAMS = ("means", "scales", "quats", "opacity", "logits", "vel_ego", "vel_dyn", "t_anchor", "sigma_t")
 
 

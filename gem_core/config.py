@@ -55,7 +55,12 @@ class GridConfig:
 
 OCC3D_GRID = GridConfig()
 
-__all__ = ["GridConfig", "OCC3D_GRID"]
+FORECAST_HORIZONS: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+"""s after the observation: the horizons forecasts are published and scored at by default (the occupancy
+forecasting protocol: every 0.5 s keyframe of the 3 s horizon); gem_node's ``horizons``, gem-bag-infer's
+``--horizons``, the demo."""
+
+__all__ = ["GridConfig", "OCC3D_GRID", "FORECAST_HORIZONS"]
 
 
 @dataclass(frozen=True)

@@ -478,7 +478,7 @@ def _evaluate_from_args(args: argparse.Namespace, parser: argparse.ArgumentParse
     from gem_core.checkpoint import load_model
     from gem_core.config import PRESETS, SMALL
     from gem_core.data import DatasetConfig, ImageConfig, OccDataset
-    from gem_core.data.nuscenes import CAMERA_CHANNELS
+    from gem_core.sensors import CAMERA_CHANNELS
 
     model = None
     if args.checkpoint:

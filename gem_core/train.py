@@ -258,7 +258,7 @@ def warmup_cosine(step: int, warmup: int, total: int) -> float:
 def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
     """The OccDataset matching the model's cameras, image size, history and future, maybe subset."""
     from gem_core.data import DatasetConfig, ImageConfig, OccDataset
-    from gem_core.data.nuscenes import CAMERA_CHANNELS
+    from gem_core.sensors import CAMERA_CHANNELS
 
     if model_cfg.num_cameras > len(CAMERA_CHANNELS):
         raise ValueError(f"num_cameras {model_cfg.num_cameras} exceeds the {len(CAMERA_CHANNELS)} nuScenes cameras")

@@ -59,8 +59,10 @@ from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 from gem_core.ingest.tf_tree import StaticTransforms, planar_pose_matrix, transform_points
 from gem_ros.diagnostics import CounterWindow, pipeline_level, rate_level
-from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
-                            horizon_topic_suffix, is_shipped_config, model_config, output_grid)
+from gem_ros.param_declarations import declare_node_params
+from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, is_shipped_config, model_config,
+                            output_grid)
+from gem_ros.topics import horizon_topic_suffix
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
 

@@ -1,230 +1,254 @@
-"""Every parameter of ``gem_node``: declared in one place (:func:`declare_node_params`), validated, and
-mapped into gem_core's :class:`~gem_core.config.ModelConfig` in one place (:func:`model_config`).
+"""Every parameter of ``gem_node`` in one list, ROS-free: the fields of :class:`NodeParams` (name, type,
+default, description, and for the few that ``ros2 param set`` may change, their range).
 
-Defaults live here and in ``gem_ros/config/gem_node.yaml`` (the same values; ``tests/test_node_params.py``
-checks that they agree). Topic defaults follow the project's conventions (``bags/topics.py``), so a
-converted bag plays straight into the node.
+From that list come the rclpy declarations (:func:`gem_ros.param_declarations.declare_node_params`), the
+shipped ``gem_ros/config/gem_node.yaml`` (:func:`defaults_yaml`: ``python -m gem_ros.params >
+gem_ros/config/gem_node.yaml``; ``tests/test_node_params.py`` fails when the file is not current) and the
+defaults gem-bag-infer shares with the node (:data:`NODE_DEFAULTS`). Values are validated (:func:`validate`)
+and mapped into gem_core's :class:`~gem_core.config.ModelConfig` (:func:`model_config`) here, once.
+
+Nothing here imports rclpy (``tests/test_foundation.py`` imports it with ROS blocked), so the bag tools may
+use it. Topic defaults follow the project's ROS names (:mod:`gem_ros.topics`), so a converted bag plays
+straight into the node. Descriptions say what a value does, with its unit; measurements behind a default
+(speed, memory) are in the README's "Speed and memory", with the CPU they were taken on.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+import re
+import sys
+import textwrap
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.node import Node
-from rclpy.parameter import Parameter
+import torch
 
-from gem_core.config import PRESETS, GridConfig, ModelConfig
+from gem_core.backbone import encoder_inference_dtype
+from gem_core.config import FORECAST_HORIZONS, PRESETS, GridConfig, ModelConfig
+from gem_core.data.synth.rig import make_cameras
 from gem_core.geometry import quat_wxyz_from_rotation, xyzw_from_wxyz
-
-CAMERA_CHANNELS: tuple[str, ...] = (
-    "cam_front", "cam_front_right", "cam_front_left", "cam_back", "cam_back_left", "cam_back_right",
-)
-"""Camera channels in the model's camera order (nuScenes order, lower case = ROS frame ids)."""
+from gem_core.ingest.odometry import OdometryLimits
+from gem_ros.topics import (BASE_FRAME, CAMERA_NAMES, ODOM_FRAME, ODOM_TOPIC, camera_info_topic,
+                            compressed_image_topic, horizon_topic_suffix, optical_frame_id, raw_image_topic)
 
 IMAGE_TRANSPORTS = ("compressed", "raw")
 INFERENCE_TRIGGERS = ("keyframe", "fixed_rate")
 DEVICES = ("cpu", "cuda")
 SPLAT_BACKENDS = ("auto", "cpp", "torch")
 NETWORK_RUNTIMES = ("torchscript", "eager")
+DEFAULT_PRESET = "SMALL"
+
+READ_ONLY_REASON = "read-only: fixed at start-up (model, topics, threads); restart gem_node to change it"
+
+ParameterValue = bool | int | float | str | list[bool] | list[int] | list[float] | list[str]
+"""A parameter value as ROS holds it (arrays as lists)."""
 
 
 class ParameterError(ValueError):
     """A parameter value that the node cannot run with; the message names the parameter."""
 
 
-def _nominal_extrinsics() -> list[float]:
+def _nominal_extrinsics() -> tuple[float, ...]:
     """The synthetic (nuScenes-like) rig of ``gem_core.data.synth.rig``: per camera (x, y, z, qx, qy, qz, qw),
     base_link -> camera optical frame (x right, y down, z forward).
 
     Used only for cameras whose transform /tf_static does not provide.
     """
-    from gem_core.data.synth.rig import make_cameras
-
     out: list[float] = []
     for cam in make_cameras(1600, 900):
         out += [float(v) for v in cam.cam_to_ego[:3, 3]]
         out += xyzw_from_wxyz(quat_wxyz_from_rotation(cam.cam_to_ego[:3, :3])).tolist()
-    return out
+    return tuple(out)
 
 
-# name: (default, description). The order is the order of declaration (and of the YAML file).
-PARAMETERS: dict[str, tuple[object, str]] = {
-    "camera_topics": ([f"/{c}/image_raw/compressed" for c in CAMERA_CHANNELS],
-                      "Camera image topics, one per camera in the model's camera order (front, front_right, "
-                      "front_left, back, back_left, back_right). CompressedImage or Image per image_transport; "
-                      "with image_transport 'raw' these defaults become /<channel>/image_raw."),
-    "camera_info_topics": ([f"/{c}/camera_info" for c in CAMERA_CHANNELS],
-                           "sensor_msgs/CameraInfo topics, same order as camera_topics (K of the source image)."),
-    "camera_frames": ([f"{c}_optical_frame" for c in CAMERA_CHANNELS],
-                      "TF frame ids of the cameras' optical frames (REP 103: x right, y down, z forward), same "
-                      "order as camera_topics; looked up on /tf_static as base_frame -> camera frame, chains "
-                      "composed (base_frame -> cam_x -> cam_x_optical_frame). A frame whose name ends in "
-                      "_optical_frame but that is not published is taken from its body name (bags of "
-                      "converter version 1)."),
-    "camera_extrinsics": (_nominal_extrinsics(),
-                          "Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, "
-                          "qz, qw) in camera order; replaced per camera by /tf_static when it arrives."),
-    "image_transport": ("compressed", "'compressed' (sensor_msgs/CompressedImage, JPEG/PNG) or 'raw' "
-                                      "(sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8)."),
-    "odom_topic": ("/odom", "nav_msgs/Odometry topic: pose of base_frame in the odom frame."),
-    "odom_tolerance": (0.25, "s: the odometry sample nearest to a frame's stamp must be at most this far away."),
-    "odom_max_position": (1.0e6, "m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible)."),
-    "odom_max_speed": (70.0, "m/s: odometry implying a faster motion since the last accepted pose is rejected "
-                             "(odom_implausible; a jump, not a drive)."),
-    "odom_max_yaw_rate": (3.0, "rad/s: odometry implying a faster turn since the last accepted pose is rejected "
-                               "(odom_implausible)."),
-    "odom_relocalise_after": (1.0, "s: rejected odometry that stays consistent with itself this long is a "
-                                   "relocalisation: the history is reset and the new poses are used (no forecast "
-                                   "mixes poses from both sides of the jump)."),
-    "checkpoint": ("", "GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt "
-                       "when it exists and the configuration is preset SMALL without overrides, else a randomly "
-                       "initialised model (outputs are meaningless; a warning is logged)."),
-    "preset": ("SMALL", "Model configuration preset: " + ", ".join(PRESETS) + "."),
-    "model_num_gaussians": (0, "Override of the preset's number of Gaussians Q (0 = preset value)."),
-    "model_image_size": ([0, 0], "Override of the preset's network input size [H, W] pixels ([0, 0] = preset)."),
-    "device": ("cpu", "Torch device: 'cpu' or 'cuda' (optionally 'cuda:N')."),
-    "encoder_precision": ("auto", "Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, about 3x faster "
-                                  "there, else float32), 'float32' or 'bfloat16'. The refiner, heads and splat "
-                                  "always run in float32."),
-    "network_runtime": ("torchscript", "How the network runs: 'torchscript' (encoder and refiner traced once at "
-                                       "start-up, a few seconds, and checked against eager; they then run in "
-                                       "C++ without taking Python's GIL per op: 1.3-2x faster in the node) or "
-                                       "'eager' (plain PyTorch, the reference)."),
-    "splat_backend": ("auto", "gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), "
-                              "'cpp' or 'torch'. The kernel is compiled (once) at start-up."),
-    "output_grid": ([0.0], "Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, "
-                           "z_max, voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A "
-                           "smaller or coarser grid makes splatting cheaper."),
-    "num_threads": (0, "torch.set_num_threads for CPU inference (0 = torch's default)."),
-    "python_switch_interval": (0.0001, "s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The "
-                                       "compute thread gives up and retakes the GIL around each Python-level "
-                                       "torch call (slicing, splat set-up; every network op with "
-                                       "network_runtime 'eager'); with the executor's threads busy in Python "
-                                       "each retake can wait up to this long. Set by gem_node's main, not by a "
-                                       "GemNode built in another process."),
-    "memory_trim_every": (1, "Inferences between glibc malloc_trim calls (0 = never; a no-op without glibc). Each "
-                             "inference frees tens of MB in sizes that vary with the forecast, and glibc keeps "
-                             "freed pages in its per-thread arenas: trimming after every inference (~3 ms, after "
-                             "the clouds are out) keeps the resident size ~60 MiB lower and flat over a looped "
-                             "replay; every 20 let it rise 4-7 % in 10 minutes."),
-    "horizons": ([0.5, 1.0, 1.5, 2.0, 2.5, 3.0],
-                 "s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside "
-                 "(0, model horizon]."),
-    "inference_trigger": ("keyframe", "'keyframe': run on each synchronised keyframe (keyframe_rate, on the "
-                                      "camera stamps); 'fixed_rate': run at inference_rate Hz (wall clock) on "
-                                      "the newest synchronised frame."),
-    "keyframe_rate": (2.0, "Hz of keyframes on the camera stamps (the model's history spacing is 1 / frame_dt)."),
-    "inference_rate": (2.0, "Hz of the wall-clock timer when inference_trigger is 'fixed_rate'."),
-    "base_frame": ("base_link", "Ego frame id: output clouds, plan and markers are in it."),
-    "odom_frame": ("odom", "Frame id of the odometry pose (the frame output_frame may select)."),
-    "output_frame": ("base_link", "Frame of the occupancy clouds and the query service's cloud, always at the "
-                                  "observation stamp their header carries: base_frame (default: the ego frame "
-                                  "at the observation, the frame the plan is in; static voxels stay put over "
-                                  "the horizon, only moving objects move) or odom_frame (the same points "
-                                  "moved by the odometry pose at the observation). Either way TF draws every "
-                                  "horizon where it belongs."),
-    "sync_tolerance": (0.05, "s: the 6 camera stamps of a synchronised frame span at most this."),
-    "history_length": (2.0, "s of history kept (frames older than newest - history_length are dropped); must "
-                            "cover the model's (num_history - 1) * frame_dt."),
-    "history_tolerance": (0.1, "s: a history frame may be this far from its ideal time newest - k * frame_dt."),
-    "min_probability": (0.5, "Occupancy probability threshold of the published clouds and the default of the "
-                             "query service."),
-    "splat_min_alpha": (0.05, "Splat approximation of the clouds and the query service: a Gaussian's "
-                              "contribution to a voxel below this is left out (each voxel's occupancy moves by at "
-                              "most the sum of what is left out). 0.05: the six-horizon splat 167 -> 112 ms and "
-                              "held-out IoU / mIoU no lower than exact (tools/min_alpha_study.py); 1/255 is 3D "
-                              "Gaussian Splatting's rule; 0 = exact, as gem-bag-infer and gem-eval."),
-    "publish_gaussians": (True, "Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference."),
-    "publish_markers": (True, "Publish ~/gaussian_markers (visualization_msgs/MarkerArray)."),
-    "max_markers": (500, "Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each)."),
-    "lazy_publishing": (True, "Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic "
-                              "has subscribers (as image_transport does); the plan, the diagnostics and the world "
-                              "kept for the query service are always updated. false = always publish everything."),
-    "query_timeout": (5.0, "s a ~/query_occupancy call waits for the compute thread (which answers between the "
-                           "steps of an inference) before it fails with a message saying so."),
-    "camera_timeout": (1.0, "s (wall clock) without a message before a camera is reported stale."),
-    "max_world_age": (5.0, "s (wall clock) since the kept world's newest frame was complete after which "
-                           "~/query_occupancy answers success = false with the age (cameras stale or "
-                           "unsynchronised, inference stuck) and /diagnostics reports ERROR."),
-    "max_output_latency": (1.0, "s: /diagnostics warns when an inference's outputs came later than this after "
-                                "its frame was complete."),
-    "time_jump_threshold": (1.0, "s: a stamp this far behind the newest one seen is a time jump backwards "
-                                 "(e.g. a bag loop): the history is reset."),
-    "diagnostics_period": (1.0, "s between /diagnostics messages."),
-    "diagnostics_window": (10.0, "s of the past that /diagnostics levels judge (rejected inputs, output rate): a "
-                                 "fault raises WARN and the level returns to OK once this long has passed "
-                                 "without it, as diagnostic_updater's windowed statuses do."),
-}
-
-
-RUNTIME_PARAMETERS: dict[str, tuple[float, float] | None] = {
-    "min_probability": (0.0, 1.0),
-    "splat_min_alpha": (0.0, 0.5),
-    "max_markers": (0, 100_000),
-    "publish_markers": None,
-    "lazy_publishing": None,
-    "output_frame": None,
-}
-"""Parameters that ``ros2 param set`` may change while the node runs (name -> descriptor range or None); they
-take effect from the next inference or query. Every other parameter is read-only: it shapes the model, the
-subscriptions or the threads built at start-up (restart the node to change it)."""
-
-READ_ONLY_REASON = "read-only: fixed at start-up (model, topics, threads); restart gem_node to change it"
+def _param(default: object, description: str, *, runtime: bool = False,
+           value_range: tuple[float, float] | None = None):  # noqa: ANN202 - a dataclass field
+    """A :class:`NodeParams` field: its default and, in its metadata, what :class:`ParameterSpec` needs."""
+    return field(default=default, metadata={"description": description, "runtime": runtime,
+                                            "value_range": value_range})
 
 
 @dataclass(frozen=True)
 class NodeParams:
-    """The node's validated parameters (names as in :data:`PARAMETERS`)."""
+    """The node's parameters: each field is one ROS parameter (the order of declaration and of the YAML file),
+    its default the field's, its description, run-time changeability and range in the field's metadata
+    (read as :data:`PARAMETERS`). An instance built by :func:`validate` holds checked values."""
 
-    camera_topics: tuple[str, ...]
-    camera_info_topics: tuple[str, ...]
-    camera_frames: tuple[str, ...]
-    camera_extrinsics: tuple[float, ...]
-    image_transport: str
-    odom_topic: str
-    odom_tolerance: float
-    odom_max_position: float
-    odom_max_speed: float
-    odom_max_yaw_rate: float
-    odom_relocalise_after: float
-    checkpoint: str
-    preset: str
-    model_num_gaussians: int
-    model_image_size: tuple[int, ...]
-    device: str
-    encoder_precision: str
-    network_runtime: str
-    splat_backend: str
-    output_grid: tuple[float, ...]
-    num_threads: int
-    python_switch_interval: float
-    memory_trim_every: int
-    horizons: tuple[float, ...]
-    inference_trigger: str
-    keyframe_rate: float
-    inference_rate: float
-    base_frame: str
-    odom_frame: str
-    output_frame: str
-    sync_tolerance: float
-    history_length: float
-    history_tolerance: float
-    min_probability: float
-    splat_min_alpha: float
-    publish_gaussians: bool
-    publish_markers: bool
-    max_markers: int
-    lazy_publishing: bool
-    query_timeout: float
-    camera_timeout: float
-    max_world_age: float
-    max_output_latency: float
-    time_jump_threshold: float
-    diagnostics_period: float
-    diagnostics_window: float
+    camera_topics: tuple[str, ...] = _param(
+        tuple(compressed_image_topic(c) for c in CAMERA_NAMES),
+        "Camera image topics, one per camera in the model's camera order (front, front_right, front_left, back, "
+        "back_left, back_right). CompressedImage or Image per image_transport; with image_transport 'raw' these "
+        "defaults become /<channel>/image_raw.")
+    camera_info_topics: tuple[str, ...] = _param(
+        tuple(camera_info_topic(c) for c in CAMERA_NAMES),
+        "sensor_msgs/CameraInfo topics, same order as camera_topics (K of the source image).")
+    camera_frames: tuple[str, ...] = _param(
+        tuple(optical_frame_id(c) for c in CAMERA_NAMES),
+        "TF frame ids of the cameras' optical frames (REP 103: x right, y down, z forward), same order as "
+        "camera_topics; looked up on /tf_static as base_frame -> camera frame, chains composed (base_frame -> "
+        "cam_x -> cam_x_optical_frame). A frame whose name ends in _optical_frame but that is not published is "
+        "taken from its body name (bags of converter version 1).")
+    camera_extrinsics: tuple[float, ...] = _param(
+        _nominal_extrinsics(),
+        "Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, qz, qw) in camera "
+        "order; replaced per camera by /tf_static when it arrives.")
+    image_transport: str = _param(
+        "compressed", "'compressed' (sensor_msgs/CompressedImage, JPEG/PNG) or 'raw' (sensor_msgs/Image: rgb8, "
+        "bgr8, rgba8, bgra8, mono8).")
+    odom_topic: str = _param(ODOM_TOPIC, "nav_msgs/Odometry topic: pose of base_frame in the odom frame.")
+    odom_tolerance: float = _param(
+        0.25, "s: the odometry sample nearest to a frame's stamp must be at most this far away.")
+    odom_max_position: float = _param(
+        OdometryLimits.max_position, "m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible).")
+    odom_max_speed: float = _param(
+        OdometryLimits.max_speed, "m/s: odometry implying a faster motion since the last accepted pose is "
+        "rejected (odom_implausible; a jump, not a drive).")
+    odom_max_yaw_rate: float = _param(
+        OdometryLimits.max_yaw_rate, "rad/s: odometry implying a faster turn since the last accepted pose is "
+        "rejected (odom_implausible).")
+    odom_relocalise_after: float = _param(
+        OdometryLimits.relocalise_after, "s: rejected odometry that stays consistent with itself this long is a "
+        "relocalisation: the history is reset and the new poses are used (no forecast mixes poses from both "
+        "sides of the jump).")
+    checkpoint: str = _param(
+        "", "GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it "
+        "exists and the configuration is preset SMALL without overrides, else a randomly initialised model "
+        "(outputs are meaningless; a warning is logged).")
+    preset: str = _param(DEFAULT_PRESET, "Model configuration preset: " + ", ".join(PRESETS) + ".")
+    model_num_gaussians: int = _param(0, "Override of the preset's number of Gaussians Q (0 = preset value).")
+    model_image_size: tuple[int, ...] = _param(
+        (0, 0), "Override of the preset's network input size [H, W] pixels ([0, 0] = preset).")
+    device: str = _param("cpu", "Torch device: 'cpu' or 'cuda' (optionally 'cuda:N').")
+    encoder_precision: str = _param(
+        "auto", "Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, else float32), 'float32' or "
+        "'bfloat16'. The refiner, heads and splat always run in float32.")
+    network_runtime: str = _param(
+        "torchscript", "How the network runs: 'torchscript' (encoder and refiner traced once at start-up, a few "
+        "seconds, and checked against eager; they then run in C++ without taking Python's GIL per op) or "
+        "'eager' (plain PyTorch, the reference).")
+    splat_backend: str = _param(
+        "auto", "gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), 'cpp' or "
+        "'torch'. The kernel is compiled (once) at start-up.")
+    output_grid: tuple[float, ...] = _param(
+        (0.0,), "Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, z_max, "
+        "voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A smaller or coarser grid "
+        "makes splatting cheaper.")
+    num_threads: int = _param(0, "torch.set_num_threads for CPU inference (0 = torch's default).")
+    python_switch_interval: float = _param(
+        0.0001, "s, sys.setswitchinterval of the gem_node process (0 = Python's default, 0.005). The compute "
+        "thread gives up and retakes the GIL around each Python-level torch call (slicing, splat set-up; every "
+        "network op with network_runtime 'eager'); with the executor's threads busy in Python each retake can "
+        "wait up to this long. Set by gem_node's main, not by a GemNode built in another process.")
+    memory_trim_every: int = _param(
+        1, "Inferences between glibc malloc_trim calls, made after the clouds are out (0 = never; a no-op "
+        "without glibc). Each inference frees buffers whose sizes vary with the forecast, and glibc keeps "
+        "freed pages in its per-thread arenas: trimming returns them, so the resident size stays flat.")
+    horizons: tuple[float, ...] = _param(
+        FORECAST_HORIZONS, "s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each "
+        "inside (0, model horizon].")
+    inference_trigger: str = _param(
+        "keyframe", "'keyframe': run on each synchronised keyframe (keyframe_rate, on the camera stamps); "
+        "'fixed_rate': run at inference_rate Hz (wall clock) on the newest synchronised frame.")
+    keyframe_rate: float = _param(
+        1.0 / PRESETS[DEFAULT_PRESET].frame_dt,
+        "Hz of keyframes on the camera stamps (the model's history spacing is 1 / frame_dt).")
+    inference_rate: float = _param(2.0, "Hz of the wall-clock timer when inference_trigger is 'fixed_rate'.")
+    base_frame: str = _param(BASE_FRAME, "Ego frame id: output clouds, plan and markers are in it.")
+    odom_frame: str = _param(ODOM_FRAME, "Frame id of the odometry pose (the frame output_frame may select).")
+    output_frame: str = _param(
+        BASE_FRAME, "Frame of the occupancy clouds and the query service's cloud, always at the observation "
+        "stamp their header carries: base_frame (default: the ego frame at the observation, the frame the plan "
+        "is in; static voxels stay put over the horizon, only moving objects move) or odom_frame (the same "
+        "points moved by the odometry pose at the observation). Either way TF draws every horizon where it "
+        "belongs.", runtime=True)
+    sync_tolerance: float = _param(0.05, "s: the 6 camera stamps of a synchronised frame span at most this.")
+    history_length: float = _param(
+        2.0, "s of history kept (frames older than newest - history_length are dropped); must cover the "
+        "model's (num_history - 1) * frame_dt.")
+    history_tolerance: float = _param(
+        0.1, "s: a history frame may be this far from its ideal time newest - k * frame_dt.")
+    min_probability: float = _param(
+        0.5, "Occupancy probability threshold of the published clouds and the default of the query service.",
+        runtime=True, value_range=(0.0, 1.0))
+    splat_min_alpha: float = _param(
+        0.05, "Splat approximation of the clouds and the query service: a Gaussian's contribution to a voxel "
+        "below this is left out (each voxel's occupancy moves by at most the sum of what is left out). At 0.05 "
+        "the held-out IoU / mIoU are no lower than exact (tools/min_alpha_study.py); 1/255 is 3D Gaussian "
+        "Splatting's rule; 0 = exact, as gem-bag-infer and gem-eval.", runtime=True, value_range=(0.0, 0.5))
+    publish_gaussians: bool = _param(True, "Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference.")
+    publish_markers: bool = _param(
+        True, "Publish ~/gaussian_markers (visualization_msgs/MarkerArray).", runtime=True)
+    max_markers: int = _param(
+        500, "Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each).",
+        runtime=True, value_range=(0, 100_000))
+    lazy_publishing: bool = _param(
+        True, "Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic has "
+        "subscribers (as image_transport does); the plan, the diagnostics and the world kept for the query "
+        "service are always updated. false = always publish everything.", runtime=True)
+    query_timeout: float = _param(
+        5.0, "s a ~/query_occupancy call waits for the compute thread (which answers between the steps of an "
+        "inference) before it fails with a message saying so.")
+    camera_timeout: float = _param(1.0, "s (wall clock) without a message before a camera is reported stale.")
+    max_world_age: float = _param(
+        5.0, "s (wall clock) since the kept world's newest frame was complete after which ~/query_occupancy "
+        "answers success = false with the age (cameras stale or unsynchronised, inference stuck) and "
+        "/diagnostics reports ERROR.")
+    max_output_latency: float = _param(
+        1.0, "s: /diagnostics warns when an inference's outputs came later than this after its frame was "
+        "complete.")
+    time_jump_threshold: float = _param(
+        1.0, "s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the "
+        "history is reset.")
+    diagnostics_period: float = _param(1.0, "s between /diagnostics messages.")
+    diagnostics_window: float = _param(
+        10.0, "s of the past that /diagnostics levels judge (rejected inputs, output rate): a fault raises WARN "
+        "and the level returns to OK once this long has passed without it, as diagnostic_updater's windowed "
+        "statuses do.")
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One parameter of gem_node as it is declared to ROS (read from a :class:`NodeParams` field).
+
+    Attributes:
+        name: the ROS parameter name (= the NodeParams field).
+        default: the default as ROS holds it (arrays as lists).
+        description: what the value does, with its unit.
+        runtime: whether ``ros2 param set`` may change it while the node runs; every other parameter is
+            read-only (it shapes the model, the subscriptions or the threads built at start-up).
+        value_range: (from, to), inclusive, declared to ROS for a run-time number; None = no range.
+    """
+
+    name: str
+    default: ParameterValue
+    description: str
+    runtime: bool = False
+    value_range: tuple[float, float] | None = None
+
+
+def _ros_value(value: object) -> ParameterValue:
+    """A NodeParams value as ROS holds it: tuples become lists."""
+    return list(value) if isinstance(value, tuple) else value  # type: ignore[return-value]
+
+
+PARAMETERS: dict[str, ParameterSpec] = {
+    f.name: ParameterSpec(f.name, _ros_value(f.default), **f.metadata) for f in fields(NodeParams)}
+"""name -> :class:`ParameterSpec`, in the order of declaration: the one list, read from NodeParams."""
+
+RUNTIME_PARAMETERS: frozenset[str] = frozenset(name for name, spec in PARAMETERS.items() if spec.runtime)
+"""Parameters that ``ros2 param set`` may change while the node runs; they take effect from the next inference
+or query. Every other parameter is read-only (restart the node to change it)."""
+
+NODE_DEFAULTS = NodeParams()
+"""The defaults as values (the checkpoint unresolved: :func:`validate` resolves it); gem-bag-infer uses the
+node's ingestion defaults (sync, history, odometry tolerances) from here."""
+
+
+def default_values() -> dict[str, ParameterValue]:
+    """name -> default, as ROS holds them (fresh lists): what :func:`validate` takes."""
+    return {name: list(spec.default) if isinstance(spec.default, list) else spec.default
+            for name, spec in PARAMETERS.items()}
 
 
 def camera_topics_for_transport(topics: list[str], transport: str) -> list[str]:
@@ -238,8 +262,8 @@ def camera_topics_for_transport(topics: list[str], transport: str) -> list[str]:
     Raises:
         ParameterError: raw transport on ``.../compressed`` topics, or compressed transport on the raw defaults.
     """
-    compressed_defaults = [f"/{c}/image_raw/compressed" for c in CAMERA_CHANNELS]
-    raw_defaults = [f"/{c}/image_raw" for c in CAMERA_CHANNELS]
+    compressed_defaults = [compressed_image_topic(c) for c in CAMERA_NAMES]
+    raw_defaults = [raw_image_topic(c) for c in CAMERA_NAMES]
     if transport == "raw":
         if topics == compressed_defaults:
             return raw_defaults
@@ -257,58 +281,6 @@ def camera_topics_for_transport(topics: list[str], transport: str) -> list[str]:
     return topics
 
 
-def _parameter_type(default: object) -> Parameter.Type:
-    if isinstance(default, bool):
-        return Parameter.Type.BOOL
-    if isinstance(default, int):
-        return Parameter.Type.INTEGER
-    if isinstance(default, float):
-        return Parameter.Type.DOUBLE
-    if isinstance(default, str):
-        return Parameter.Type.STRING
-    if isinstance(default, list) and default and isinstance(default[0], str):
-        return Parameter.Type.STRING_ARRAY
-    if isinstance(default, list) and default and isinstance(default[0], int) and not isinstance(default[0], bool):
-        return Parameter.Type.INTEGER_ARRAY
-    return Parameter.Type.DOUBLE_ARRAY
-
-
-def declare_node_params(node: Node) -> NodeParams:
-    """Declare every parameter on ``node`` (with descriptions), read and validate them.
-
-    Integer values given for double parameters (``-p sync_tolerance:=1``) are accepted.
-
-    Raises:
-        ParameterError: a value the node cannot run with, naming the parameter.
-    """
-    values: dict[str, object] = {}
-    for name, (default, description) in PARAMETERS.items():
-        ptype = _parameter_type(default)
-        # Doubles accept integer overrides (``-p sync_tolerance:=1``): dynamic typing, checked in _coerce.
-        descriptor = _descriptor(name, description, ptype)
-        try:
-            param = node.declare_parameter(name, default, descriptor)
-        except Exception as exc:  # rclpy raises several types (InvalidParameterTypeException, ...)
-            raise ParameterError(f"parameter '{name}': {exc}") from exc
-        values[name] = _coerce(name, param.value, default)
-    return validate(values)
-
-
-def _descriptor(name: str, description: str, ptype: Parameter.Type) -> ParameterDescriptor:
-    """The descriptor of one parameter: read-only unless in RUNTIME_PARAMETERS (then with its range)."""
-    dynamic = name in RUNTIME_PARAMETERS
-    descriptor = ParameterDescriptor(
-        description=description if dynamic else f"{description} ({READ_ONLY_REASON})", read_only=not dynamic,
-        dynamic_typing=ptype in (Parameter.Type.DOUBLE, Parameter.Type.DOUBLE_ARRAY))
-    bounds = RUNTIME_PARAMETERS.get(name)
-    if bounds is not None and ptype == Parameter.Type.INTEGER:
-        descriptor.integer_range = [IntegerRange(from_value=int(bounds[0]), to_value=int(bounds[1]), step=1)]
-    elif bounds is not None:
-        descriptor.floating_point_range = [FloatingPointRange(from_value=float(bounds[0]), to_value=float(bounds[1]),
-                                                              step=0.0)]
-    return descriptor
-
-
 def apply_runtime_changes(params: NodeParams, changes: dict[str, object]) -> NodeParams:
     """``params`` with run-time changes applied (names of RUNTIME_PARAMETERS), validated as at start-up.
 
@@ -321,11 +293,11 @@ def apply_runtime_changes(params: NodeParams, changes: dict[str, object]) -> Nod
             raise ParameterError(f"parameter '{name}' does not exist")
         if name not in RUNTIME_PARAMETERS:
             raise ParameterError(f"parameter '{name}' is {READ_ONLY_REASON}")
-        values[name] = _coerce(name, value, PARAMETERS[name][0])
+        values[name] = coerce_value(name, value, PARAMETERS[name].default)
     return validate(values)
 
 
-def _coerce(name: str, value: object, default: object) -> object:
+def coerce_value(name: str, value: object, default: object) -> object:
     """Accept ints for doubles (and int arrays for double arrays); reject other type changes."""
     if isinstance(default, float):
         if isinstance(value, (int, float)) and not isinstance(value, bool):
@@ -392,11 +364,8 @@ def validate(values: dict[str, object]) -> NodeParams:
     device = str(v["device"])
     if device.split(":")[0] not in DEVICES:
         raise ParameterError(f"parameter 'device' must be 'cpu' or 'cuda[:N]', got {device!r}")
-    if device.startswith("cuda"):
-        import torch
-        if not torch.cuda.is_available():
-            raise ParameterError(f"parameter 'device' is {device!r} but torch sees no CUDA device")
-    from gem_core.backbone import encoder_inference_dtype
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ParameterError(f"parameter 'device' is {device!r} but torch sees no CUDA device")
     try:
         encoder_inference_dtype(str(v["encoder_precision"]), device)
     except ValueError as exc:
@@ -528,11 +497,64 @@ def output_grid(params: NodeParams) -> GridConfig:
         raise ParameterError(f"parameter 'output_grid': {exc}") from exc
 
 
-def horizon_topic_suffix(horizon_s: float) -> str:
-    """``0.5 -> "t0500ms"``: the per-horizon occupancy topic name (whole milliseconds)."""
-    return f"t{int(round(horizon_s * 1000)):04d}ms"
+def _yaml_scalar(value: object) -> str:
+    """A scalar in YAML that PyYAML and rclpy read back as the same Python value."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        text = repr(value)
+        mantissa, e, exponent = text.partition("e")
+        if e:  # YAML 1.1 floats need a '.' in the mantissa and a signed exponent: 1e-05 -> 1.0e-05
+            mantissa = mantissa if "." in mantissa else mantissa + ".0"
+            text = f"{mantissa}e{exponent if exponent[0] in '+-' else '+' + exponent}"
+        return text
+    if isinstance(value, int):
+        return str(value)
+    text = str(value)
+    plain = re.fullmatch(r"[A-Za-z_/][A-Za-z0-9_./-]*", text) is not None
+    if plain and text.lower() not in ("true", "false", "yes", "no", "on", "off", "null", "y", "n", "~"):
+        return text
+    return "'" + text.replace("'", "''") + "'"
 
 
-__all__ = ["CAMERA_CHANNELS", "PARAMETERS", "RUNTIME_PARAMETERS", "apply_runtime_changes", "camera_topics_for_transport", "NodeParams", "ParameterError", "declare_node_params", "validate",
-           "model_config", "output_grid", "horizon_topic_suffix", "SHIPPED_MODEL", "shipped_checkpoint",
-           "resolve_checkpoint", "is_shipped_config"]
+def _yaml_entry(name: str, value: ParameterValue) -> list[str]:
+    """The lines of one parameter under ``ros__parameters`` (4-space indent)."""
+    if not isinstance(value, list):
+        return [f"    {name}: {_yaml_scalar(value)}"]
+    if value and isinstance(value[0], str):
+        return [f"    {name}:"] + [f"      - {_yaml_scalar(v)}" for v in value]
+    if len(value) <= 8:
+        return [f"    {name}: [{', '.join(_yaml_scalar(v) for v in value)}]"]
+    rows = [", ".join(f"{v:.6f}" for v in value[i:i + 7]) for i in range(0, len(value), 7)]
+    return [f"    {name}: ["] + [f"      {row}," for row in rows[:-1]] + [f"      {rows[-1]}", "    ]"]
+
+
+def defaults_yaml(node_name: str = "gem_node") -> str:
+    """The shipped ``gem_ros/config/gem_node.yaml``: every parameter with its default, its description as a
+    comment and, for the run-time ones, that ``ros2 param set`` may change them."""
+    lines = [
+        f"# Default parameters of {node_name} (ros2 run gem_ros gem_node --ros-args --params-file <this file>).",
+        "# Generated from gem_ros/params.py (NodeParams): python -m gem_ros.params > gem_ros/config/gem_node.yaml",
+        "# (tests/test_node_params.py fails when this file is not what NodeParams gives).",
+        f"{node_name}:",
+        "  ros__parameters:",
+    ]
+    for spec in PARAMETERS.values():
+        note = spec.description
+        if spec.runtime:
+            bounds = "" if spec.value_range is None else f", in [{spec.value_range[0]}, {spec.value_range[1]}]"
+            note += f" Run-time: ros2 param set may change it{bounds}."
+        lines += textwrap.wrap(note, width=110, initial_indent="    # ", subsequent_indent="    # ",
+                               break_on_hyphens=False)
+        lines += _yaml_entry(spec.name, spec.default)
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["NodeParams", "ParameterSpec", "ParameterError", "PARAMETERS", "RUNTIME_PARAMETERS", "NODE_DEFAULTS",
+           "READ_ONLY_REASON", "ParameterValue", "default_values", "coerce_value", "apply_runtime_changes",
+           "camera_topics_for_transport", "validate", "model_config", "output_grid", "SHIPPED_MODEL",
+           "shipped_checkpoint", "resolve_checkpoint", "is_shipped_config", "defaults_yaml"]
+
+
+if __name__ == "__main__":
+    sys.stdout.write(defaults_yaml())

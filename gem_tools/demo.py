@@ -49,17 +49,17 @@ import torch
 
 from gem_core import visualize as vis
 from gem_core.classes import DYNAMIC_CLASSES, FREE
-from gem_core.config import OCC3D_GRID, GridConfig
-from gem_core.data.occ3d import dense_ground_truth, dense_labels
+from gem_core.config import FORECAST_HORIZONS, OCC3D_GRID, GridConfig
+from gem_core.data.occ3d import GT_MATCH_NS, dense_ground_truth, dense_labels
 from gem_core.geometry import yaw_from_quat_wxyz
+from gem_core.ingest.sync import NS
+from gem_core.sensors import CAMERA_CHANNELS
 from gem_core.metrics import OccupancyMetrics, confusion_matrix, geometry_iou, mean_iou
+from gem_ros.topics import OCC3D_GT_TOPIC, ODOM_TOPIC, camera_info_topic, horizon_topic_suffix, occupancy_topic
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_BAG = REPO / "bags" / "sample" / "synth_sample"
-HORIZONS: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 QUERY_TIMES: tuple[float, ...] = (0.8, 1.37, 2.6)
-GT_MATCH_NS = 100_000_000  # a ground-truth message within 0.1 s of observation + t is "the" one
-NS = 1_000_000_000
 
 OUTPUT_FILES: dict[str, str] = {
     "forecast_tNNNNms.png": "forecast (left) vs ground truth (right) at each horizon, camera-visible voxels, "
@@ -119,7 +119,8 @@ class HorizonScore:
 
 
 def score_forecasts(forecasts: Sequence[Forecast], truth: dict[int, tuple[np.ndarray, np.ndarray]],
-                    horizons: Sequence[float] = HORIZONS, grid: GridConfig = OCC3D_GRID) -> list[HorizonScore]:
+                    horizons: Sequence[float] = FORECAST_HORIZONS,
+                    grid: GridConfig = OCC3D_GRID) -> list[HorizonScore]:
     """Dataset-style IoU / mIoU per horizon (confusion matrices summed over every forecast, camera mask on, and
     where a forecast gives one, only the voxels its published grid covers), and the copy-last baseline (the ground truth at the observation, copied to the future) on the same pairs.
 
@@ -430,8 +431,6 @@ class Recorder:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import PointCloud2
 
-        from bags.topics import ODOM_TOPIC
-        from gem_ros.params import horizon_topic_suffix
 
         self.rclpy = rclpy
         self.context = rclpy.Context()
@@ -443,7 +442,7 @@ class Recorder:
         self.messages: dict[str, list[Any]] = {}
         qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
         ns = f"/{node_name}"
-        self.cloud_topics = {h: f"{ns}/occupancy/{horizon_topic_suffix(h)}" for h in HORIZONS}
+        self.cloud_topics = {h: occupancy_topic(h, ns) for h in FORECAST_HORIZONS}
         self.plan_topic, self.world_topic = f"{ns}/plan", f"{ns}/gaussians"
         self.odom_topic = ODOM_TOPIC
         subs = [(PointCloud2, t) for t in self.cloud_topics.values()] + [
@@ -469,7 +468,6 @@ class Recorder:
         from rclpy.qos import qos_profile_sensor_data
         from sensor_msgs.msg import CameraInfo
 
-        from bags.topics import CAMERA_CHANNELS, camera_info_topic
         from bags.typestore import bag_typestore
 
         first: dict[str, bytes] = {}
@@ -628,7 +626,6 @@ def read_ground_truth(bag: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     from rosbags.highlevel import AnyReader
 
     from bags.messages import parse_pointcloud2, stamp_to_ns
-    from bags.topics import OCC3D_GT_TOPIC
     from bags.typestore import bag_typestore
 
     out = {}
@@ -644,7 +641,6 @@ def replay_topics(bag: Path) -> list[str]:
     """The bag's topics minus /occ3d/ground_truth (which the demo reads from the file instead)."""
     import yaml
 
-    from bags.topics import OCC3D_GT_TOPIC
 
     meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     return [t["topic_metadata"]["name"] for t in meta["topics_with_message_count"]
@@ -789,7 +785,7 @@ def run(args: argparse.Namespace) -> dict:
         "checkpoint": str(checkpoint), "bag": str(bag), "rate": args.rate, "bag_keyframes": n_kf,
         "keyframes_possible": max(0, n_kf - 4), "keyframes_forecast": len(forecasts),
         "ground_truth_keyframes": len(truth), **metrics_info,
-        "clouds_received": {f"{h:.1f}": sum(h in fc.clouds for fc in forecasts) for h in HORIZONS},
+        "clouds_received": {f"{h:.1f}": sum(h in fc.clouds for fc in forecasts) for h in FORECAST_HORIZONS},
         "observations_s": [round((fc.observation_ns - min(truth)) / NS, 3) for fc in forecasts],
         "node_mean_latency_ms": float(diagnostics["mean_latency_ms"]) if diagnostics.get("mean_latency_ms")
         else math.nan,
@@ -813,14 +809,14 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
     in_gt_frame = {fc.observation_ns: fc for fc in (scored if scored is not None else forecasts)}
     stamps = sorted(truth)
     complete = [fc for fc in forecasts
-                if all(match_stamp(stamps, fc.observation_ns + int(round(h * NS))) is not None for h in HORIZONS)
-                and len(fc.clouds) == len(HORIZONS)]
+                if all(match_stamp(stamps, fc.observation_ns + int(round(h * NS))) is not None for h in FORECAST_HORIZONS)
+                and len(fc.clouds) == len(FORECAST_HORIZONS)]
     if not forecasts:
         raise DemoError("no forecast was recorded")
     # the picked forecast: the latest one whose whole 3 s future is in the bag (else the first one)
     pick = complete[-1] if complete else forecasts[0]
     obs_s = (pick.observation_ns - (stamps[0] if stamps else pick.observation_ns)) / NS
-    for h in HORIZONS:
+    for h in FORECAST_HORIZONS:
         gt_ns = match_stamp(stamps, pick.observation_ns + int(round(h * NS)))
         if gt_ns is None or h not in pick.clouds:
             continue
@@ -832,7 +828,7 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
         if h in scored_fc.coverage:
             mask = mask & scored_fc.coverage[h]
         img, _, _ = forecast_picture(pred, gt, mask, h, title=f"(observation at {obs_s:.1f} s of the bag)")
-        save_png(out / f"forecast_t{int(round(h * 1000)):04d}ms.png", img)
+        save_png(out / f"forecast_{horizon_topic_suffix(h)}.png", img)
     if pick.gaussians is not None:
         now = match_stamp(stamps, pick.observation_ns)
         save_png(out / "gaussians.png", gaussians_picture(pick.gaussians, truth[now][0] if now else None))
@@ -843,9 +839,9 @@ def write_pictures(out: Path, forecasts: Sequence[Forecast], truth: dict, odom: 
         tp = true_path(odom, fc.observation_ns, [0.5 * (k + 1) for k in range(len(fc.plan) - 1)])
         if tp is not None:
             l2_all.append(plan_l2(fc.plan[1:], tp))
-    if pick.plan is not None and HORIZONS[-1] in pick.clouds:
+    if pick.plan is not None and FORECAST_HORIZONS[-1] in pick.clouds:
         tp = true_path(odom, pick.observation_ns, [0.5 * (k + 1) for k in range(len(pick.plan) - 1)])
-        img = plan_picture(dense_labels(*pick.clouds[HORIZONS[-1]]), pick.plan[1:], tp, HORIZONS[-1],
+        img = plan_picture(dense_labels(*pick.clouds[FORECAST_HORIZONS[-1]]), pick.plan[1:], tp, FORECAST_HORIZONS[-1],
                            l2=plan_l2(pick.plan[1:], tp) if tp is not None else ())
         save_png(out / "plan.png", img)
     if queries:

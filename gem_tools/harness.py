@@ -29,7 +29,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from gem_core.data.synth.rig import make_cameras
 from gem_ros.conversions import ns_to_stamp
-from gem_ros.params import CAMERA_CHANNELS
+from gem_ros.topics import (BASE_FRAME, CAMERA_NAMES, ODOM_FRAME, ODOM_TOPIC, camera_info_topic,
+                            compressed_image_topic, optical_frame_id)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -129,7 +130,7 @@ class SyntheticCameras:
     def image_msg(self, cam: int, stamp_ns: int, data: bytes | None = None, fmt: str = "jpeg") -> CompressedImage:
         msg = CompressedImage(format=fmt)
         msg.header.stamp = ns_to_stamp(stamp_ns)
-        msg.header.frame_id = f"{CAMERA_CHANNELS[cam]}_optical_frame"  # REP 103
+        msg.header.frame_id = optical_frame_id(CAMERA_NAMES[cam])  # REP 103
         msg.data = self.jpeg(cam, stamp_ns) if data is None else data
         return msg
 
@@ -137,16 +138,16 @@ class SyntheticCameras:
         c = self.cameras[cam]
         msg = CameraInfo(width=c.width, height=c.height, distortion_model="plumb_bob")
         msg.header.stamp = ns_to_stamp(stamp_ns)
-        msg.header.frame_id = f"{CAMERA_CHANNELS[cam]}_optical_frame"
+        msg.header.frame_id = optical_frame_id(CAMERA_NAMES[cam])
         msg.k = [float(v) for v in c.intrinsic.reshape(-1)]
         msg.p = [float(c.intrinsic[0, 0]), 0.0, float(c.intrinsic[0, 2]), 0.0,
                  0.0, float(c.intrinsic[1, 1]), float(c.intrinsic[1, 2]), 0.0, 0.0, 0.0, 1.0, 0.0]
         return msg
 
     def odom_msg(self, stamp_ns: int, x: float | None = None) -> Odometry:
-        msg = Odometry(child_frame_id="base_link")
+        msg = Odometry(child_frame_id=BASE_FRAME)
         msg.header.stamp = ns_to_stamp(stamp_ns)
-        msg.header.frame_id = "odom"
+        msg.header.frame_id = ODOM_FRAME
         msg.pose.pose.position.x = self.speed * stamp_ns * 1e-9 if x is None else x
         msg.pose.pose.orientation.w = 1.0
         msg.twist.twist.linear.x = self.speed
@@ -172,11 +173,11 @@ class GraphProbe:
         self._stop = False
         self._clients: dict[tuple[type, str], Any] = {}
         self._spinner = threading.Thread(target=self._spin, daemon=True)
-        self.image_pubs = [self.node.create_publisher(CompressedImage, f"/{c}/image_raw/compressed",
-                                                      qos_profile_sensor_data) for c in CAMERA_CHANNELS]
-        self.info_pubs = [self.node.create_publisher(CameraInfo, f"/{c}/camera_info", qos_profile_sensor_data)
-                          for c in CAMERA_CHANNELS]
-        self.odom_pub = self.node.create_publisher(Odometry, "/odom", qos_profile_sensor_data)
+        self.image_pubs = [self.node.create_publisher(CompressedImage, compressed_image_topic(c),
+                                                      qos_profile_sensor_data) for c in CAMERA_NAMES]
+        self.info_pubs = [self.node.create_publisher(CameraInfo, camera_info_topic(c), qos_profile_sensor_data)
+                          for c in CAMERA_NAMES]
+        self.odom_pub = self.node.create_publisher(Odometry, ODOM_TOPIC, qos_profile_sensor_data)
         self._spinner.start()
 
     def _spin(self) -> None:

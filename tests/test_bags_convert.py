@@ -14,8 +14,9 @@ from rosbags.highlevel import AnyReader
 from bags import messages as m
 from bags.convert_nuscenes import main as convert_main
 from bags.ego_motion import ego_track
-from bags.topics import (CAMERA_CHANNELS, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, TF_TOPIC,
-                         camera_info_topic, compressed_image_topic, raw_image_topic)
+from gem_core.sensors import CAMERA_CHANNELS
+from gem_ros.topics import (LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, TF_TOPIC, camera_info_topic,
+                            compressed_image_topic, raw_image_topic)
 from bags.typestore import bag_typestore
 from gem_core.data.nuscenes import NuScenesTables
 from gem_core.data.occ3d import dense_ground_truth, load_labels, voxel_centres

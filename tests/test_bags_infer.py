@@ -16,7 +16,7 @@ from bags import messages as m
 from bags.convert_nuscenes import main as convert_main
 from bags.infer import KeyframeFeed
 from bags.infer import main as infer_main
-from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, occupancy_topic
+from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, gem_occupancy_topic
 from bags.typestore import bag_typestore
 from gem_core.config import SMALL
 from gem_core.ingest.errors import InputRejected, RejectReason
@@ -109,18 +109,6 @@ def test_feed_rejects_frames_without_odometry() -> None:
     assert all(f.pose is not None for _, frames in runs for f in frames)
 
 
-def test_feed_defaults_are_the_nodes() -> None:
-    pytest.importorskip("rclpy")
-    from gem_ros.params import PARAMETERS
-
-    for name, value in [("sync_tolerance", infer.SYNC_TOLERANCE), ("history_length", infer.HISTORY_LENGTH),
-                        ("history_tolerance", infer.HISTORY_TOLERANCE), ("odom_tolerance", infer.ODOM_TOLERANCE),
-                        ("time_jump_threshold", infer.TIME_JUMP_THRESHOLD),
-                        ("keyframe_rate", 1 / SMALL.frame_dt)]:
-        assert PARAMETERS[name][0] == value, name
-    assert PARAMETERS["inference_trigger"][0] == "keyframe"
-
-
 def test_bag_infer_needs_no_rclpy() -> None:
     code = ("import sys; sys.modules['rclpy'] = None; sys.modules['sensor_msgs'] = None; "
             "import bags.infer, gem_core.ingest.sync")
@@ -150,9 +138,9 @@ def test_bag_infer_writes_forecasts_and_scores(bag: Path, tmp_path: Path, capsys
     with AnyReader([result], default_typestore=bag_typestore()) as reader:
         for conn, ts, raw in reader.messages():
             msgs.setdefault(conn.topic, []).append((ts, reader.deserialize(raw, conn.msgtype)))
-    assert set(msgs) == {occupancy_topic(0.5), occupancy_topic(1.0), GEM_PLAN_TOPIC, GEM_GAUSSIANS_TOPIC}
+    assert set(msgs) == {gem_occupancy_topic(0.5), gem_occupancy_topic(1.0), GEM_PLAN_TOPIC, GEM_GAUSSIANS_TOPIC}
     assert all(len(v) == 1 for v in msgs.values())
-    ts, cloud = msgs[occupancy_topic(1.0)][0]
+    ts, cloud = msgs[gem_occupancy_topic(1.0)][0]
     assert m.stamp_to_ns(cloud.header.stamp) == ts and cloud.header.frame_id == "base_link"
     pts = m.parse_pointcloud2(cloud)
     assert pts.dtype.names == ("x", "y", "z", "label", "probability")

@@ -11,7 +11,7 @@ from rosbags.highlevel import AnyReader
 
 from bags.convert_nuscenes import main as convert_main
 from bags.infer import main as infer_main
-from bags.topics import OCC3D_GT_TOPIC
+from gem_ros.topics import OCC3D_GT_TOPIC
 from bags.typestore import bag_typestore
 from test_bags_fixture import VERSION, write_nuscenes_fixture
 

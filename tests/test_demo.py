@@ -10,15 +10,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from gem_core.ingest.sync import NS
 from gem_core.classes import CLASS_COLORS, CLASS_INDEX, FREE
 from gem_core.config import GridConfig
 from gem_core.data.occ3d import dense_ground_truth, dense_labels
 from gem_tools import demo
-from gem_ros.params import PARAMETERS, resolve_checkpoint, validate
+from gem_ros.params import default_values, resolve_checkpoint, validate
 
 GRID = GridConfig(x_range=(-8.0, 8.0), y_range=(-8.0, 8.0), z_range=(-1.0, 0.6), voxel_size=0.4)  # 40 x 40 x 4
 CAR, ROAD = CLASS_INDEX["car"], CLASS_INDEX["driveable_surface"]
-NS = 1_000_000_000
 
 
 def centre(i: int, j: int, k: int) -> list[float]:
@@ -173,7 +173,7 @@ def test_summary_numbers_and_markdown(tmp_path):
 
 
 def test_default_checkpoint_rule(tmp_path):
-    defaults = {name: default for name, (default, _) in PARAMETERS.items()}
+    defaults = default_values()
     explicit = tmp_path / "mine.pt"
     assert validate({**defaults, "checkpoint": str(explicit)}).checkpoint == str(explicit)
     # a configuration other than the shipped one (SMALL without overrides) never gets the shipped model

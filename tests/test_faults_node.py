@@ -25,10 +25,10 @@ from sensor_msgs.msg import Image
 from gem_ros.conversions import ns_to_stamp, stamp_to_ns
 from gem_tools.harness import (REPO, TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id, ros_env)
-from gem_ros.params import CAMERA_CHANNELS, PARAMETERS, ParameterError, validate
-from gem_core.ingest.sync import CameraSynchroniser
+from gem_ros.params import ParameterError, default_values, validate
+from gem_ros.topics import CAMERA_NAMES
+from gem_core.ingest.sync import NS, CameraSynchroniser
 
-NS = 1_000_000_000
 HALF = NS // 2
 T0 = 500 * NS
 
@@ -131,7 +131,7 @@ def _raw_image(rig: SyntheticCameras, cam: int, stamp_ns: int) -> Image:
     img = rig.base[cam]
     msg = Image(height=img.shape[0], width=img.shape[1], encoding="rgb8", is_bigendian=0, step=img.shape[1] * 3)
     msg.header.stamp = ns_to_stamp(stamp_ns)
-    msg.header.frame_id = CAMERA_CHANNELS[cam]
+    msg.header.frame_id = CAMERA_NAMES[cam]
     msg.data = img.tobytes()
     return msg
 
@@ -141,7 +141,7 @@ def test_raw_transport_subscribes_to_the_raw_topics() -> None:
     with NodeProcess(domain, (*TINY_MODEL_ARGS, "-p", "image_transport:=raw")) as node, GraphProbe(domain) as probe:
         probe.subscribe(Path, "/gem_node/plan")
         raw_pubs = [probe.node.create_publisher(Image, f"/{c}/image_raw", qos_profile_sensor_data)
-                    for c in CAMERA_CHANNELS]
+                    for c in CAMERA_NAMES]
         deadline = time.monotonic() + 40.0
         while time.monotonic() < deadline and not all(p.get_subscription_count() for p in [*raw_pubs, probe.odom_pub]):
             time.sleep(0.05)
@@ -162,13 +162,13 @@ def test_raw_transport_subscribes_to_the_raw_topics() -> None:
 
 
 def test_topics_follow_the_transport_and_new_limits_are_checked() -> None:
-    defaults = {name: default for name, (default, _) in PARAMETERS.items()}
+    defaults = default_values()
     assert validate({**defaults, "image_transport": "raw"}).camera_topics == tuple(
-        f"/{c}/image_raw" for c in CAMERA_CHANNELS)
-    custom = [f"/rig/{c}/image" for c in CAMERA_CHANNELS]
+        f"/{c}/image_raw" for c in CAMERA_NAMES)
+    custom = [f"/rig/{c}/image" for c in CAMERA_NAMES]
     assert validate({**defaults, "image_transport": "raw", "camera_topics": custom}).camera_topics == tuple(custom)
     with pytest.raises(ParameterError, match="names raw image topics"):
-        validate({**defaults, "camera_topics": [f"/{c}/image_raw" for c in CAMERA_CHANNELS]})
+        validate({**defaults, "camera_topics": [f"/{c}/image_raw" for c in CAMERA_NAMES]})
     for name in ("odom_max_speed", "odom_max_yaw_rate", "odom_max_position", "odom_relocalise_after",
                  "max_world_age", "max_output_latency"):
         with pytest.raises(ParameterError, match=name):
@@ -176,7 +176,7 @@ def test_topics_follow_the_transport_and_new_limits_are_checked() -> None:
 
 
 def test_raw_transport_on_compressed_topics_is_refused_at_start() -> None:
-    topics = "[" + ", ".join(f"/{c}/image_raw/compressed" for c in reversed(CAMERA_CHANNELS)) + "]"
+    topics = "[" + ", ".join(f"/{c}/image_raw/compressed" for c in reversed(CAMERA_NAMES)) + "]"
     res = subprocess.run([sys.executable, "-m", "gem_ros.node", "--ros-args", "-p", "image_transport:=raw",
                           "-p", f"camera_topics:={topics}"], cwd=str(REPO), env=ros_env(private_domain_id()),
                          capture_output=True, text=True, timeout=60)

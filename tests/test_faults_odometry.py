@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from nav_msgs.msg import Path
 
+from gem_core.ingest.sync import NS
 from gem_core.ingest.errors import InputRejected, RejectReason
 from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 
-NS = 1_000_000_000
 HALF = NS // 2
 
 
@@ -68,14 +68,6 @@ def test_gate_passes_driving_and_rejects_jumps() -> None:
 def test_limits_must_be_positive() -> None:
     with pytest.raises(ValueError, match="max_speed"):
         OdometryLimits(max_speed=0.0)
-
-
-def test_gate_defaults_are_the_nodes_parameters() -> None:
-    from gem_ros.params import PARAMETERS
-
-    limits = OdometryLimits()
-    for name in ("max_position", "max_speed", "max_yaw_rate", "relocalise_after"):
-        assert PARAMETERS[f"odom_{name}"][0] == getattr(limits, name), name
 
 
 def test_bag_infer_drops_implausible_odometry_and_restarts_after_a_relocalisation() -> None:

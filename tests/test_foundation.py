@@ -1,4 +1,5 @@
-"""The installable workspace: package metadata, the installed ROS layout, interfaces, and gem_core's ROS-freedom."""
+"""The installable workspace: package metadata, the installed ROS layout, interfaces, and the ROS-freedom of
+gem_core and of gem_ros's parameter list and ROS names."""
 
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ class BlockROS(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         top = name.split(".")[0]
         if top in BLOCKED or top.endswith("_msgs") or top.endswith("_srvs"):
-            raise ImportError(f"{name} is blocked: gem_core must not import ROS")
+            raise ImportError(f"{name} is blocked: gem_core and gem_ros's ROS-free modules must not import ROS")
         return None
 
 sys.meta_path.insert(0, BlockROS())
@@ -72,13 +73,15 @@ else:
 
 import gem_core
 names = [m.name for m in pkgutil.walk_packages(gem_core.__path__, "gem_core.")]
+# gem_ros's ROS-free modules: the parameter list and the ROS names, which the bag tools import
+names += ["gem_ros.params", "gem_ros.topics", "bags.topics"]
 for name in names:
     importlib.import_module(name)
 print(len(names), "modules")
 """
 
 
-def test_gem_core_imports_where_rclpy_cannot_be_imported() -> None:
+def test_ros_free_modules_import_where_rclpy_cannot_be_imported() -> None:
     out = subprocess.run([sys.executable, "-c", BLOCK_ROS], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "modules" in out.stdout

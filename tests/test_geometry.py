@@ -111,4 +111,5 @@ def test_yaw_round_trips_and_composes():
     np.testing.assert_allclose(np.arctan2(r[:, 1, 0], r[:, 0, 0]), yaw, atol=1e-12)
     # Hamilton product: rotation of a after b = R(a) R(b)
     a, b = torch.from_numpy(_random_quats(4, seed=2)), torch.from_numpy(_random_quats(4, seed=3))
-    assert_close(rotation_from_quat_wxyz(quat_multiply_wxyz(a, b)), rotation_from_quat_wxyz(a) @ rotation_from_quat_wxyz(b))
+    r_ab = rotation_from_quat_wxyz(quat_multiply_wxyz(a, b))
+    assert_close(r_ab, rotation_from_quat_wxyz(a) @ rotation_from_quat_wxyz(b))

@@ -4,6 +4,7 @@ match the configuration stops start-up with a non-zero exit."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -16,21 +17,52 @@ from gem_core.checkpoint import save_checkpoint
 from gem_core.config import SMALL
 from gem_core.model import GEM
 from gem_tools.harness import REPO, private_domain_id, ros_env
-from gem_ros.params import PARAMETERS, ParameterError, model_config, validate
+from gem_ros.params import PARAMETERS, ParameterError, default_values, defaults_yaml, model_config, validate
+
+
+YAML = REPO / "gem_ros" / "config" / "gem_node.yaml"
 
 
 def _defaults() -> dict:
-    return {name: default for name, (default, _) in PARAMETERS.items()}
+    return default_values()
 
 
 def test_yaml_defaults_match_declarations():
-    data = yaml.safe_load((REPO / "gem_ros" / "config" / "gem_node.yaml").read_text())["gem_node"]["ros__parameters"]
-    assert set(data) == set(PARAMETERS)
-    for name, (default, _) in PARAMETERS.items():
+    data = yaml.safe_load(YAML.read_text())["gem_node"]["ros__parameters"]
+    assert list(data) == list(PARAMETERS)
+    for name, spec in PARAMETERS.items():
         if name == "camera_extrinsics":
-            assert data[name] == pytest.approx(default, abs=1e-5)
+            assert data[name] == pytest.approx(spec.default, abs=1e-5)
         else:
-            assert data[name] == default, name
+            assert data[name] == spec.default and type(data[name]) is type(spec.default), name
+    # generated text and parsed generated text are the same file
+    assert yaml.safe_load(defaults_yaml())["gem_node"]["ros__parameters"].keys() == data.keys()
+
+
+def test_yaml_is_the_generated_file():
+    assert YAML.read_text() == defaults_yaml(), \
+        "gem_ros/config/gem_node.yaml is stale: python -m gem_ros.params > gem_ros/config/gem_node.yaml"
+
+
+def test_descriptions_hold_no_benchmark_figures():
+    """Measurements behind a default belong in the README's "Speed and memory" (with the CPU), not here."""
+    figure = re.compile(r"\d\s*(ms|MiB|MB|GiB|%)\b|\d(\.\d+)?x faster|->\s*\d")
+    offenders = {name: spec.description for name, spec in PARAMETERS.items() if figure.search(spec.description)}
+    assert not offenders, offenders
+
+
+def test_declarations_carry_read_only_and_ranges():
+    from rcl_interfaces.msg import ParameterDescriptor  # noqa: F401 - rclpy side only
+    from gem_ros.param_declarations import descriptor
+
+    preset = descriptor(PARAMETERS["preset"])
+    assert preset.read_only and "read-only" in preset.description
+    alpha = descriptor(PARAMETERS["splat_min_alpha"])
+    assert not alpha.read_only
+    assert (alpha.floating_point_range[0].from_value, alpha.floating_point_range[0].to_value) == (0.0, 0.5)
+    markers = descriptor(PARAMETERS["max_markers"])
+    assert (markers.integer_range[0].from_value, markers.integer_range[0].to_value) == (0, 100_000)
+    assert descriptor(PARAMETERS["sync_tolerance"]).dynamic_typing  # doubles take -p name:=1
 
 
 def test_defaults_validate_and_map_to_small():

@@ -15,13 +15,14 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 
+from gem_core.ingest.sync import NS
 from gem_core.geometry import pose_matrix_xyzw, quat_wxyz_from_rotation
 from gem_ros.conversions import ns_to_stamp
 from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
-from gem_ros.params import CAMERA_CHANNELS, PARAMETERS
+from gem_ros.params import PARAMETERS
+from gem_ros.topics import CAMERA_NAMES
 from gem_core.ingest.tf_tree import OPTICAL_IN_BODY, OPTICAL_IN_BODY_WXYZ
 
-NS = 1_000_000_000
 T0 = 700 * NS
 HALF = NS // 2
 PIPELINE = "gem_node: pipeline"
@@ -47,9 +48,9 @@ def publish_rep103_tf_static(probe: GraphProbe, stamp_ns: int) -> None:
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from tf2_msgs.msg import TFMessage
 
-    ext = np.array(PARAMETERS["camera_extrinsics"][0]).reshape(-1, 7)
+    ext = np.array(PARAMETERS["camera_extrinsics"].default).reshape(-1, 7)
     transforms = []
-    for c, (x, y, z, qx, qy, qz, qw) in zip(CAMERA_CHANNELS, ext):
+    for c, (x, y, z, qx, qy, qz, qw) in zip(CAMERA_NAMES, ext):
         optical = pose_matrix_xyzw((x, y, z), (qx, qy, qz, qw))
         bw, bx, by, bz = quat_wxyz_from_rotation(optical[:3, :3] @ OPTICAL_IN_BODY.T).tolist()
         for parent, child, t, (w, qx_, qy_, qz_) in (
@@ -102,7 +103,7 @@ def test_levels_recover_after_faults_end_and_ctrl_c_is_clean():
         assert feed_until(lambda: probe.count("/gem_node/plan") >= 1, 40.0), node.output()
         assert feed_until(lambda: level_of(probe) == 0, 10.0), (status(probe).message, node.output()[-2000:])
         values = {kv.key: kv.value for kv in status(probe).values}
-        assert values["extrinsics"] == ",".join(f"{c}:/tf_static" for c in CAMERA_CHANNELS), values
+        assert values["extrinsics"] == ",".join(f"{c}:/tf_static" for c in CAMERA_NAMES), values
         rate = status(probe, "gem_node: output rate")
         assert rate is not None and float({kv.key: kv.value for kv in rate.values}["expected_hz"]) == 2.0
 

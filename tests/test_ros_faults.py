@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from nav_msgs.msg import Path
 
+from gem_core.ingest.sync import NS
 from gem_core.backbone import encoder_inference_dtype
 from gem_tools.harness import (TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id)
-from gem_ros.params import CAMERA_CHANNELS
+from gem_ros.topics import CAMERA_NAMES
 
-NS = 1_000_000_000
 T0 = 500 * NS
 HALF = NS // 2
 FRAME_PACE_S = 0.15  # wall time between published frames (a camera rig's pacing, not a wait for a result)
@@ -118,7 +118,7 @@ def test_bad_image_is_counted_for_its_camera_and_the_node_recovers(graph: Graph,
     graph.frame(images={camera: msg})
     diag = graph.wait_diag(lambda d: int(d.get(f"rejected.{reason}", 0)) > before)
     assert int(diag[f"rejected.{reason}"]) == before + 1, diag
-    name = f"gem_node: camera {CAMERA_CHANNELS[camera]}"
+    name = f"gem_node: camera {CAMERA_NAMES[camera]}"
     cam = graph.wait_diag(lambda d: int(d.get(f"rejected.{reason}", 0)) >= 1, name=name)
     assert int(cam[f"rejected.{reason}"]) >= 1, cam
     graph.feed_until_new_plan()
@@ -146,7 +146,7 @@ def test_nan_odometry_is_counted(graph: Graph) -> None:
 
 def test_stopped_camera_is_named_stale_and_stops_inference(graph: Graph) -> None:
     """cam_back_right stops publishing: named stale in /diagnostics, no inference while it is missing."""
-    missing = CAMERA_CHANNELS.index("cam_back_right")
+    missing = CAMERA_NAMES.index("cam_back_right")
     deadline = time.monotonic() + 30.0
     while "cam_back_right" not in graph.diag().get("stale_cameras", "") and time.monotonic() < deadline:
         graph.frame(skip=(missing,))

@@ -17,6 +17,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from sensor_msgs.msg import PointCloud2
 
+from gem_core.ingest.sync import NS
 from gem_core.classes import DYNAMIC_CLASSES, FREE
 from gem_core.config import OCC3D_GRID
 from gem_core.data.occ3d import dense_labels
@@ -24,11 +25,11 @@ from gem_msgs.srv import QueryOccupancy
 from gem_ros.conversions import odometry_to_pose, read_occupancy_cloud, stamp_to_ns
 from gem_tools.demo import read_ground_truth
 from gem_tools.harness import REPO, GraphProbe, NodeProcess, private_domain_id
-from gem_ros.params import CAMERA_CHANNELS, shipped_checkpoint
+from gem_ros.params import shipped_checkpoint
+from gem_ros.topics import CAMERA_NAMES
 
 BAG = REPO / "bags" / "sample" / "synth_sample"
 CLOUD = "/gem_node/occupancy/t3000ms"
-NS = 1_000_000_000
 STATIC = np.array([c for c in range(FREE) if c not in DYNAMIC_CLASSES])
 
 pytestmark = pytest.mark.skipif(not (BAG / "metadata.yaml").is_file() or shipped_checkpoint() is None,
@@ -41,7 +42,7 @@ def read_inputs(bag: Path, until_ns: int) -> dict[str, list[tuple[int, bytes]]]:
 
     from bags.typestore import bag_typestore
 
-    wanted = {f"/{c}/image_raw/compressed" for c in CAMERA_CHANNELS} | {f"/{c}/camera_info" for c in CAMERA_CHANNELS}
+    wanted = {f"/{c}/image_raw/compressed" for c in CAMERA_NAMES} | {f"/{c}/camera_info" for c in CAMERA_NAMES}
     out: dict[str, list[tuple[int, bytes]]] = {}
     with AnyReader([bag], default_typestore=bag_typestore()) as reader:
         conns = [c for c in reader.connections if c.topic in wanted | {"/odom"}]
@@ -73,7 +74,7 @@ def publish_keyframe(probe: GraphProbe, inputs: dict, stamp: int) -> None:
     for t, raw in inputs["/odom"]:
         if stamp - NS // 2 < t <= stamp + NS // 4:                   # the pose at (and just after) the frame
             probe.odom_pub.publish(raw)
-    for cam, c in enumerate(CAMERA_CHANNELS):                       # as recorded: CameraInfo beside each image
+    for cam, c in enumerate(CAMERA_NAMES):                       # as recorded: CameraInfo beside each image
         probe.info_pubs[cam].publish(dict(inputs[f"/{c}/camera_info"])[stamp])
         probe.image_pubs[cam].publish(dict(inputs[f"/{c}/image_raw/compressed"])[stamp])
         time.sleep(0.03)  # six large best-effort images back to back can overrun Fast DDS's shared memory
@@ -82,7 +83,7 @@ def publish_keyframe(probe: GraphProbe, inputs: dict, stamp: int) -> None:
 def feed_keyframes(probe: GraphProbe, inputs: dict, keyframes: list[int]) -> None:
     """Publish the bag's keyframes 0.3 s apart (wall clock), CameraInfo first."""
     for _ in range(3):  # K before the first image, a few times: best effort, and discovery may still be settling
-        for cam, c in enumerate(CAMERA_CHANNELS):
+        for cam, c in enumerate(CAMERA_NAMES):
             probe.info_pubs[cam].publish(inputs[f"/{c}/camera_info"][0][1])
         time.sleep(0.2)
     for stamp in keyframes:

@@ -15,11 +15,11 @@ from nav_msgs.msg import Path
 from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
+from gem_core.ingest.sync import NS
 from gem_ros.conversions import ns_to_stamp, read_occupancy_cloud, stamp_to_ns
 from gem_tools.harness import TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, private_domain_id
 
 HORIZON_TOPICS = [f"/gem_node/occupancy/t{ms:04d}ms" for ms in (500, 1000, 1500, 2000, 2500, 3000)]
-NS = 1_000_000_000
 T0 = 1_000 * NS  # stamps start at 1000 s
 
 

@@ -26,15 +26,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gem_core.backbone import encoder_inference_dtype  # noqa: E402
 from gem_core.checkpoint import load_model  # noqa: E402
 from gem_core.classes import FREE  # noqa: E402
-from gem_core.config import SMALL  # noqa: E402
+from gem_core.config import FORECAST_HORIZONS, SMALL  # noqa: E402
 from gem_core.data import collate_samples  # noqa: E402
 from gem_core.data.dataset import DatasetConfig, OccDataset  # noqa: E402
 from gem_core.data.images import ImageConfig  # noqa: E402
 from gem_core.metrics import OccupancyMetrics  # noqa: E402
 from gem_core.runtime import TracedStreamer  # noqa: E402
 from gem_core.splat import splat_sparse  # noqa: E402
-
-HORIZONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     traced = TracedStreamer(model)
     ds = OccDataset(args.data, args.version, "val",
                     DatasetConfig(image=ImageConfig(image_size=SMALL.image_size), load_lidar=False))
-    metrics = {a: OccupancyMetrics(len(HORIZONS), use_camera_mask=True) for a in args.alphas}
+    metrics = {a: OccupancyMetrics(len(FORECAST_HORIZONS), use_camera_mask=True) for a in args.alphas}
     times: dict[float, list[float]] = {a: [] for a in args.alphas}
     indices = range(0, len(ds), args.stride)
     for i in indices:
@@ -59,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         with torch.inference_mode():
             feats = [traced.encode(batch.images[:, k]) for k in range(SMALL.num_history)]
             world, _ = traced.forward(batch, feats)
-            sliced = world.slice_at(torch.tensor([HORIZONS]))
+            sliced = world.slice_at(torch.tensor([FORECAST_HORIZONS]))
             for a in args.alphas:
                 t0 = time.perf_counter()
                 occ = splat_sparse(sliced, SMALL.grid, min_probability=0.5, min_alpha=a)

@@ -20,7 +20,8 @@ from torch.utils.data import Dataset
 from gem_core.config import OCC3D_GRID, GridConfig
 from gem_core.data.images import ImageConfig, load_image
 from gem_core.data.index import KeyframeIndex
-from gem_core.data.nuscenes import CAMERA_CHANNELS, NuScenesTables
+from gem_core.data.nuscenes import NuScenesTables
+from gem_core.sensors import CAMERA_CHANNELS
 from gem_core.data.occ3d import Occ3DLocator, load_labels
 from gem_core.data.sample import Sample
 from gem_core.data.splits import resolve_split

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gem_core.data.nuscenes import LIDAR_CHANNEL, NuScenesFormatError, NuScenesTables
+from gem_core.data.nuscenes import NuScenesFormatError, NuScenesTables
+from gem_core.sensors import LIDAR_CHANNEL
 from gem_core.geometry import pose_matrix_wxyz
 
 # Categories counted as agents by the box-based collision metric (OccWorld / ST-P3: vehicles and pedestrians).

@@ -21,11 +21,6 @@ import numpy as np
 from gem_core.data.paths import UnsafePathError, path_inside
 from gem_core.geometry import pose_matrix_wxyz
 
-CAMERA_CHANNELS: tuple[str, ...] = (
-    "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
-)
-LIDAR_CHANNEL = "LIDAR_TOP"
-
 REQUIRED_TABLES: tuple[str, ...] = (
     "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log",
 )
@@ -225,5 +220,5 @@ class NuScenesTables:
 
 
 __all__ = [
-    "CAMERA_CHANNELS", "LIDAR_CHANNEL", "NuScenesTables", "NuScenesFormatError", "REQUIRED_TABLES",
+    "NuScenesTables", "NuScenesFormatError", "REQUIRED_TABLES",
 ]

@@ -28,6 +28,10 @@ from gem_core.data.paths import UnsafePathError, path_inside, safe_component
 
 LABEL_KEYS: tuple[str, ...] = ("semantics", "mask_lidar", "mask_camera")
 
+GT_MATCH_NS = 100_000_000
+"""ns: the ground-truth cloud (``/occ3d/ground_truth``, 2 Hz keyframes) within 0.1 s of observation + t is the
+one a forecast for t is scored against (gem-bag-infer, the demo)."""
+
 
 class Occ3DFormatError(ValueError):
     """An Occ3D file is missing keys, has the wrong shape/dtype or values; the message names the file."""
@@ -308,7 +312,7 @@ def _splits_of(ann: object, path: Path) -> dict[str, list[str]]:
 
 
 __all__ = [
-    "LABEL_KEYS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
-    "voxel_centres", "voxel_indices", "dense_labels", "dense_ground_truth", "empty_labels", "load_annotation_splits", "load_annotations", "Occ3DAnnotations",
-    "resolve_gt_path", "Occ3DLocator",
+    "LABEL_KEYS", "GT_MATCH_NS", "Occ3DLabels", "Occ3DFormatError", "label_path", "load_labels", "save_labels",
+    "voxel_centres", "voxel_indices", "dense_labels", "dense_ground_truth", "empty_labels", "load_annotation_splits",
+    "load_annotations", "Occ3DAnnotations", "resolve_gt_path", "Occ3DLocator",
 ]

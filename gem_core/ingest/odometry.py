@@ -25,8 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gem_core.ingest.errors import InputRejected, RejectReason
-
-NS = 1_000_000_000
+from gem_core.ingest.sync import NS
 MIN_DT_S = 0.1
 """Shortest Δt the speed and yaw-rate limits are applied over, s."""
 

@@ -1,10 +1,11 @@
 # Default parameters of gem_node (ros2 run gem_ros gem_node --ros-args --params-file <this file>).
-# The same values as the declarations in gem_ros/params.py (tests/test_node_params.py checks it).
+# Generated from gem_ros/params.py (NodeParams): python -m gem_ros.params > gem_ros/config/gem_node.yaml
+# (tests/test_node_params.py fails when this file is not what NodeParams gives).
 gem_node:
   ros__parameters:
-    # Camera image topics, one per camera in the model's camera order (front, front_right, front_left,
-    # back, back_left, back_right). CompressedImage or Image per image_transport; with image_transport
-    # 'raw' these defaults become /<channel>/image_raw.
+    # Camera image topics, one per camera in the model's camera order (front, front_right, front_left, back,
+    # back_left, back_right). CompressedImage or Image per image_transport; with image_transport 'raw' these
+    # defaults become /<channel>/image_raw.
     camera_topics:
       - /cam_front/image_raw/compressed
       - /cam_front_right/image_raw/compressed
@@ -22,8 +23,8 @@ gem_node:
       - /cam_back_right/camera_info
     # TF frame ids of the cameras' optical frames (REP 103: x right, y down, z forward), same order as
     # camera_topics; looked up on /tf_static as base_frame -> camera frame, chains composed (base_frame ->
-    # cam_x -> cam_x_optical_frame). A frame whose name ends in _optical_frame but that is not published
-    # is taken from its body name (bags of converter version 1).
+    # cam_x -> cam_x_optical_frame). A frame whose name ends in _optical_frame but that is not published is
+    # taken from its body name (bags of converter version 1).
     camera_frames:
       - cam_front_optical_frame
       - cam_front_right_optical_frame
@@ -31,8 +32,8 @@ gem_node:
       - cam_back_optical_frame
       - cam_back_left_optical_frame
       - cam_back_right_optical_frame
-    # Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, qz, qw) in
-    # camera order; replaced per camera by /tf_static when it arrives.
+    # Fallback base_frame -> camera transforms, 7 numbers per camera (x, y, z [m], qx, qy, qz, qw) in camera
+    # order; replaced per camera by /tf_static when it arrives.
     camera_extrinsics: [
       1.700000, 0.020000, 1.510000, -0.500000, 0.500000, -0.500000, 0.500000,
       1.550000, -0.490000, 1.500000, -0.212631, 0.674380, -0.674380, 0.212631,
@@ -49,21 +50,21 @@ gem_node:
     # s: the odometry sample nearest to a frame's stamp must be at most this far away.
     odom_tolerance: 0.25
     # m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible).
-    odom_max_position: 1.0e+6
-    # m/s: odometry implying a faster motion since the last accepted pose is rejected (odom_implausible;
-    # a jump, not a drive).
+    odom_max_position: 1000000.0
+    # m/s: odometry implying a faster motion since the last accepted pose is rejected (odom_implausible; a
+    # jump, not a drive).
     odom_max_speed: 70.0
     # rad/s: odometry implying a faster turn since the last accepted pose is rejected (odom_implausible).
     odom_max_yaw_rate: 3.0
     # s: rejected odometry that stays consistent with itself this long is a relocalisation: the history is
     # reset and the new poses are used (no forecast mixes poses from both sides of the jump).
     odom_relocalise_after: 1.0
-    # GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it
-    # exists and the configuration is preset SMALL without overrides, else a randomly initialised model
-    # (outputs are meaningless; a warning is logged).
+    # GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it exists
+    # and the configuration is preset SMALL without overrides, else a randomly initialised model (outputs are
+    # meaningless; a warning is logged).
     checkpoint: ''
-    # Model configuration preset: PAPER, SMALL, GAUSSIANS_6400, GAUSSIANS_12800, UNIFIED_VELOCITY,
-    # FULL_4D.
+    # Model configuration preset: PAPER, SMALL, GAUSSIANS_6400, GAUSSIANS_12800, UNIFIED_VELOCITY, FULL_4D,
+    # PAPER_LIDAR, SMALL_LIDAR.
     preset: SMALL
     # Override of the preset's number of Gaussians Q (0 = preset value).
     model_num_gaussians: 0
@@ -71,37 +72,36 @@ gem_node:
     model_image_size: [0, 0]
     # Torch device: 'cpu' or 'cuda' (optionally 'cuda:N').
     device: cpu
-    # Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, about 3x faster there, else float32),
-    # 'float32' or 'bfloat16'. The refiner, heads and splat always run in float32.
+    # Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, else float32), 'float32' or 'bfloat16'.
+    # The refiner, heads and splat always run in float32.
     encoder_precision: auto
     # How the network runs: 'torchscript' (encoder and refiner traced once at start-up, a few seconds, and
-    # checked against eager; they then run in C++ without taking Python's GIL per op: 1.3-2x faster in the
-    # node) or 'eager' (plain PyTorch, the reference).
+    # checked against eager; they then run in C++ without taking Python's GIL per op) or 'eager' (plain
+    # PyTorch, the reference).
     network_runtime: torchscript
-    # gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), 'cpp' or 'torch'.
-    # The kernel is compiled (once) at start-up.
+    # gem_core splat backend: 'auto' (the C++ CPU kernel when it builds, else torch), 'cpp' or 'torch'. The
+    # kernel is compiled (once) at start-up.
     splat_backend: auto
     # Grid of the published clouds and the query service: [x_min, x_max, y_min, y_max, z_min, z_max,
-    # voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A smaller or coarser grid
-    # makes splatting cheaper.
+    # voxel_size] metres; [0.0] = the model's grid (Occ3D 200x200x16, 0.4 m). A smaller or coarser grid makes
+    # splatting cheaper.
     output_grid: [0.0]
     # torch.set_num_threads for CPU inference (0 = torch's default).
     num_threads: 0
-    # s, sys.setswitchinterval of the gem_node process (0 = Python's 5 ms). The compute thread gives up and
-    # retakes the GIL around each Python-level torch call (slicing, splat set-up; every network op with
+    # s, sys.setswitchinterval of the gem_node process (0 = Python's default, 0.005). The compute thread gives
+    # up and retakes the GIL around each Python-level torch call (slicing, splat set-up; every network op with
     # network_runtime 'eager'); with the executor's threads busy in Python each retake can wait up to this
     # long. Set by gem_node's main, not by a GemNode built in another process.
     python_switch_interval: 0.0001
-    # Inferences between glibc malloc_trim calls (0 = never; a no-op without glibc). Each inference frees
-    # tens of MB in sizes that vary with the forecast, and glibc keeps freed pages in its per-thread arenas:
-    # trimming after every inference (~3 ms, after the clouds are out) keeps the resident size ~60 MiB lower
-    # and flat over a looped replay; every 20 let it rise 4-7 % in 10 minutes.
+    # Inferences between glibc malloc_trim calls, made after the clouds are out (0 = never; a no-op without
+    # glibc). Each inference frees buffers whose sizes vary with the forecast, and glibc keeps freed pages in
+    # its per-thread arenas: trimming returns them, so the resident size stays flat.
     memory_trim_every: 1
     # s after the observation: one occupancy topic ~/occupancy/tNNNNms per value, each inside (0, model
     # horizon].
     horizons: [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
-    # 'keyframe': run on each synchronised keyframe (keyframe_rate, on the camera stamps); 'fixed_rate':
-    # run at inference_rate Hz (wall clock) on the newest synchronised frame.
+    # 'keyframe': run on each synchronised keyframe (keyframe_rate, on the camera stamps); 'fixed_rate': run
+    # at inference_rate Hz (wall clock) on the newest synchronised frame.
     inference_trigger: keyframe
     # Hz of keyframes on the camera stamps (the model's history spacing is 1 / frame_dt).
     keyframe_rate: 2.0
@@ -112,9 +112,10 @@ gem_node:
     # Frame id of the odometry pose (the frame output_frame may select).
     odom_frame: odom
     # Frame of the occupancy clouds and the query service's cloud, always at the observation stamp their
-    # header carries: base_frame (default: the ego frame at the observation, the frame the plan is in;
-    # static voxels stay put over the horizon, only moving objects move) or odom_frame (the same points
-    # moved by the odometry pose at the observation). Either way TF draws every horizon where it belongs.
+    # header carries: base_frame (default: the ego frame at the observation, the frame the plan is in; static
+    # voxels stay put over the horizon, only moving objects move) or odom_frame (the same points moved by the
+    # odometry pose at the observation). Either way TF draws every horizon where it belongs. Run-time: ros2
+    # param set may change it.
     output_frame: base_link
     # s: the 6 camera stamps of a synchronised frame span at most this.
     sync_tolerance: 0.05
@@ -123,22 +124,24 @@ gem_node:
     history_length: 2.0
     # s: a history frame may be this far from its ideal time newest - k * frame_dt.
     history_tolerance: 0.1
-    # Occupancy probability threshold of the published clouds and the default of the query service.
+    # Occupancy probability threshold of the published clouds and the default of the query service. Run-time:
+    # ros2 param set may change it, in [0.0, 1.0].
     min_probability: 0.5
     # Splat approximation of the clouds and the query service: a Gaussian's contribution to a voxel below this
-    # is left out (each voxel's occupancy moves by at most the sum of what is left out). 0.05: the six-horizon
-    # splat 167 -> 112 ms and held-out IoU / mIoU no lower than exact (tools/min_alpha_study.py); 1/255 is 3D
-    # Gaussian Splatting's rule; 0 = exact, as gem-bag-infer and gem-eval.
+    # is left out (each voxel's occupancy moves by at most the sum of what is left out). At 0.05 the held-out
+    # IoU / mIoU are no lower than exact (tools/min_alpha_study.py); 1/255 is 3D Gaussian Splatting's rule; 0
+    # = exact, as gem-bag-infer and gem-eval. Run-time: ros2 param set may change it, in [0.0, 0.5].
     splat_min_alpha: 0.05
     # Publish ~/gaussians (gem_msgs/GaussianWorld) after each inference.
     publish_gaussians: true
-    # Publish ~/gaussian_markers (visualization_msgs/MarkerArray).
+    # Publish ~/gaussian_markers (visualization_msgs/MarkerArray). Run-time: ros2 param set may change it.
     publish_markers: true
-    # Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each).
+    # Ellipsoids drawn: the top-N Gaussians by opacity (plus one velocity arrow each). Run-time: ros2 param
+    # set may change it, in [0, 100000].
     max_markers: 500
-    # Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic has subscribers
-    # (as image_transport does); the plan, the diagnostics and the world kept for the query service are
-    # always updated. false = always publish everything.
+    # Compute an occupancy cloud, ~/gaussians or ~/gaussian_markers only while the topic has subscribers (as
+    # image_transport does); the plan, the diagnostics and the world kept for the query service are always
+    # updated. false = always publish everything. Run-time: ros2 param set may change it.
     lazy_publishing: true
     # s a ~/query_occupancy call waits for the compute thread (which answers between the steps of an
     # inference) before it fails with a message saying so.
@@ -146,17 +149,16 @@ gem_node:
     # s (wall clock) without a message before a camera is reported stale.
     camera_timeout: 1.0
     # s (wall clock) since the kept world's newest frame was complete after which ~/query_occupancy answers
-    # success = false with the age (cameras stale or unsynchronised, inference stuck) and /diagnostics
-    # reports ERROR.
+    # success = false with the age (cameras stale or unsynchronised, inference stuck) and /diagnostics reports
+    # ERROR.
     max_world_age: 5.0
     # s: /diagnostics warns when an inference's outputs came later than this after its frame was complete.
     max_output_latency: 1.0
-    # s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the
-    # history is reset.
+    # s: a stamp this far behind the newest one seen is a time jump backwards (e.g. a bag loop): the history
+    # is reset.
     time_jump_threshold: 1.0
     # s between /diagnostics messages.
     diagnostics_period: 1.0
-    # s of the past that /diagnostics levels judge (rejected inputs, output rate): a fault raises WARN and
-    # the level returns to OK once this long has passed without it, as diagnostic_updater's windowed
-    # statuses do.
+    # s of the past that /diagnostics levels judge (rejected inputs, output rate): a fault raises WARN and the
+    # level returns to OK once this long has passed without it, as diagnostic_updater's windowed statuses do.
     diagnostics_window: 10.0

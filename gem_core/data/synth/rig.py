@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gem_core.data.nuscenes import CAMERA_CHANNELS
+from gem_core.ingest.tf_tree import OPTICAL_IN_BODY
+from gem_core.sensors import CAMERA_CHANNELS
 
 # channel: (x, y, z) m in the ego frame, yaw (deg, 0 = forward, + = left), focal length at 1600 px width.
 _CAMERA_MOUNTS: dict[str, tuple[tuple[float, float, float], float, float]] = {
@@ -22,8 +23,6 @@ _CAMERA_MOUNTS: dict[str, tuple[tuple[float, float, float], float, float]] = {
     "CAM_BACK_LEFT": ((1.04, 0.48, 1.56), 110.0, 1256.0),
     "CAM_BACK_RIGHT": ((1.04, -0.48, 1.56), -110.0, 1259.0),
 }
-# Camera axes (x right, y down, z forward) expressed in a forward-looking ego frame (x fwd, y left, z up).
-_CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def rotz(yaw: float) -> np.ndarray:
@@ -77,7 +76,7 @@ def make_cameras(width: int, height: int) -> tuple[Camera, ...]:
         (x, y, z), yaw_deg, f = _CAMERA_MOUNTS[channel]
         k = np.array([[f * scale_x, 0.0, 0.5 * width], [0.0, f * scale_y, 0.5 * height], [0.0, 0.0, 1.0]])
         t = np.eye(4)
-        t[:3, :3] = rotz(np.deg2rad(yaw_deg)) @ _CAM_AXES
+        t[:3, :3] = rotz(np.deg2rad(yaw_deg)) @ OPTICAL_IN_BODY  # camera axes (REP 103) in the yawed body
         t[:3, 3] = (x, y, z)
         cams.append(Camera(channel, width, height, k, t))
     return tuple(cams)

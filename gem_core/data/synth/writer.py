@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from gem_core.data.nuscenes import CAMERA_CHANNELS, LIDAR_CHANNEL
+from gem_core.sensors import CAMERA_CHANNELS, LIDAR_CHANNEL
 from gem_core.data.occ3d import save_labels
 from gem_core.data.synth.annotations import (box_record_fields, dataset_tables, keyframe_boxes, map_png,
                                              points_in_box, visibility_token, visible_fraction, LABEL_CATEGORY)
