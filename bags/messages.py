@@ -16,6 +16,7 @@ import numpy as np
 
 from bags.typestore import bag_typestore
 from gem_core.geometry import pose_matrix_wxyz
+from gem_core.ingest.sync import NS
 
 # sensor_msgs/PointField datatypes <-> numpy dtypes (little endian).
 _POINTFIELD_DTYPES: dict[int, np.dtype] = {
@@ -45,12 +46,12 @@ def stamp(ns: int) -> Any:
     ns = int(ns)
     if ns < 0:
         raise ValueError(f"a ROS stamp must be >= 0 ns, got {ns}")
-    return _types()["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    return _types()["builtin_interfaces/msg/Time"](sec=ns // NS, nanosec=ns % NS)
 
 
 def stamp_to_ns(time_msg: Any) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time."""
-    return int(time_msg.sec) * 1_000_000_000 + int(time_msg.nanosec)
+    return int(time_msg.sec) * NS + int(time_msg.nanosec)
 
 
 def header(ns: int, frame: str) -> Any:

@@ -46,8 +46,9 @@ def _unit_quats_numpy(q: ArrayLike) -> np.ndarray:
     return a / n
 
 
-def _rotation_entries(w, x, y, z):  # noqa: ANN001, ANN202 - floats, arrays or tensors alike
-    """The nine entries (row-major) of the rotation matrix of the unit quaternion w + xi + yj + zk."""
+def _rotation_entries(w: _T, x: _T, y: _T, z: _T) -> tuple[_T, ...]:
+    """The nine entries (row-major) of the rotation matrix of the unit quaternion w + xi + yj + zk (each
+    component a Tensor or an array [...]; the same arithmetic for both)."""
     return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
             2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))

@@ -29,19 +29,20 @@ from gem_core.data.images import ImageConfig, ResizeCrop, resize_crop_for
 from gem_core.gaussians import GaussianWorld
 from gem_core.geometry import pose_matrix_xyzw, quat_wxyz_from_yaw, xyzw_from_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_core.ingest.errors
+from gem_core.ingest.sync import NS
 
 # --- time ------------------------------------------------------------------------------------------
 
 
 def stamp_to_ns(stamp: Time) -> int:
     """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return int(stamp.sec) * NS + int(stamp.nanosec)
 
 
 def ns_to_stamp(ns: int) -> Time:
     """Integer nanoseconds (>= 0) -> builtin_interfaces/Time."""
     ns = max(int(ns), 0)
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    return Time(sec=ns // NS, nanosec=ns % NS)
 
 
 # --- images ----------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import sys
 import textwrap
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -63,7 +64,7 @@ def _nominal_extrinsics() -> tuple[float, ...]:
 
 
 def _param(default: object, description: str, *, runtime: bool = False,
-           value_range: tuple[float, float] | None = None):  # noqa: ANN202 - a dataclass field
+           value_range: tuple[float, float] | None = None) -> Any:
     """A :class:`NodeParams` field: its default and, in its metadata, what :class:`ParameterSpec` needs."""
     return field(default=default, metadata={"description": description, "runtime": runtime,
                                             "value_range": value_range})
