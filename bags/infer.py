@@ -41,14 +41,13 @@ from tqdm import tqdm
 from bags import messages as m
 from bags.bag_reader import bag_messages, deserialize, open_bag
 from bags.bag_writer import AtomicBagWriter
-from bags.topics import (BASE_FRAME, CAMERA_CHANNELS, GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, OCC3D_GT_TOPIC,
-                         ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic, compressed_image_topic, frame_id,
-                         occupancy_topic, optical_frame_id, raw_image_topic)
+from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, gem_occupancy_topic
 from gem_core.backbone import ENCODER_PRECISIONS
-from gem_core.classes import CLASS_NAMES, FREE
-from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig
-from gem_core.data.nuscenes import pose_matrix
-from gem_core.data.occ3d import Occ3DLocator, load_labels
+from gem_core.classes import CLASS_NAMES
+from gem_core.config import FORECAST_HORIZONS, OCC3D_GRID, PRESETS, GridConfig, ModelConfig
+from gem_core.data.occ3d import GT_MATCH_NS, Occ3DLocator, dense_ground_truth, load_labels
+from gem_core.geometry import pose_matrix_wxyz
+from gem_core.sensors import CAMERA_CHANNELS
 from gem_core.ingest.errors import InputRejected, RejectReason
 from gem_core.ingest.feed import FeedConfig, KeyframeFeed
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
@@ -56,9 +55,10 @@ from gem_core.ingest.sync import NS
 from gem_core.ingest.tf_tree import StaticTransforms
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_core.streaming import SourceCamera, StreamingEngine
+from gem_ros.topics import (BASE_FRAME, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic,
+                            compressed_image_topic, frame_id, optical_frame_id, raw_image_topic)
 
-EVAL_STEPS = 6  # future keyframes 0.5 ... 3 s, the forecasting protocol
-GT_MATCH_NS = 100_000_000
+EVAL_STEPS = len(FORECAST_HORIZONS)  # future keyframes 0.5 ... 3 s, the forecasting protocol
 
 ODOM_TOLERANCE = FeedConfig().odom_tolerance  # s: gem_node's default (a frame needs an odometry sample this near)
 ODOM_LIMITS = OdometryLimits()  # odom_max_position, odom_max_speed, odom_max_yaw_rate, odom_relocalise_after
@@ -94,24 +94,6 @@ class BagContext:
         i = int(np.searchsorted(self.odom_stamps, ns))
         cands = [j for j in (i - 1, i) if 0 <= j < len(self.odom_stamps)]
         return min(cands, key=lambda j: abs(int(self.odom_stamps[j]) - ns))
-
-
-def dense_ground_truth(points: np.ndarray, grid: GridConfig = OCC3D_GRID) -> tuple[np.ndarray, np.ndarray]:
-    """Dense (semantics [X, Y, Z] uint8, camera mask [X, Y, Z] bool) from an /occ3d/ground_truth cloud.
-
-    Voxels not in the cloud are free and not camera-visible (the converter lists every occupied voxel
-    and every camera-visible one).
-    """
-    sem = np.full(grid.shape, FREE, np.uint8)
-    mask = np.zeros(grid.shape, bool)
-    origin = np.array(grid.origin)
-    xyz = np.stack([points["x"], points["y"], points["z"]], 1).astype(np.float64)
-    idx = np.floor((xyz - origin) / grid.voxel_size).astype(np.int64)
-    inside = ((idx >= 0) & (idx < np.array(grid.shape))).all(1)
-    i, j, k = idx[inside].T
-    sem[i, j, k] = points["label"][inside]
-    mask[i, j, k] = points["visible"][inside].astype(bool)
-    return sem, mask
 
 
 def plausible_odometry(stamps: np.ndarray, poses: np.ndarray, limits: OdometryLimits = ODOM_LIMITS
@@ -167,7 +149,7 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
         elif conn.topic == ODOM_TOPIC:
             t, q = m.odometry_pose(msg)
             stamps.append(m.stamp_to_ns(msg.header.stamp))
-            poses.append(pose_matrix(t, q))
+            poses.append(pose_matrix_wxyz(t, q))
         elif conn.topic == OCC3D_GT_TOPIC:
             gt[m.stamp_to_ns(msg.header.stamp)] = dense_ground_truth(m.parse_pointcloud2(msg))
         else:
@@ -223,7 +205,7 @@ def odometry_sample(msg: Any) -> tuple[int, np.ndarray]:
     values = np.concatenate([t, q])
     if not np.isfinite(values).all() or not np.linalg.norm(q) > 1e-9:
         raise InputRejected(RejectReason.ODOM_NON_FINITE, f"odometry pose has unusable values {values.tolist()}")
-    return m.stamp_to_ns(msg.header.stamp), pose_matrix(t, q)
+    return m.stamp_to_ns(msg.header.stamp), pose_matrix_wxyz(t, q)
 
 
 def world_arrays(world: Any) -> dict[str, np.ndarray]:
@@ -244,7 +226,7 @@ class InferOptions:
     progress bar), score (against the bag's ground truth when it has some; a dense splat of the Occ3D grid at
     six times per forecast)."""
 
-    horizons: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    horizons: tuple[float, ...] = FORECAST_HORIZONS
     min_probability: float = 0.5
     max_inferences: int = 0
     progress: bool = True
@@ -363,7 +345,7 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                     voxels = engine.occupancy(forecast, opts.horizons, opts.min_probability)
                     for horizon, vox in zip(opts.horizons, voxels):
                         pts = m.occupancy_points(vox.centres, vox.labels, probability=vox.probability)
-                        writer.write(occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
+                        writer.write(gem_occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
                     writer.write(GEM_PLAN_TOPIC, now, plan_message(now, engine.plan_poses(forecast)))
                     writer.write(GEM_GAUSSIANS_TOPIC, now, m.gaussian_world(now, BASE_FRAME, world_arrays(forecast.world),
                                                                             cfg.horizon, CLASS_NAMES))

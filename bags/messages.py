@@ -16,8 +16,9 @@ import numpy as np
 
 from bags.typestore import bag_typestore
 from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, raw_network_image
-from gem_core.data.nuscenes import pose_matrix
+from gem_core.geometry import pose_matrix_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.sync import NS
 
 # sensor_msgs/PointField datatypes <-> numpy dtypes (little endian).
 _POINTFIELD_DTYPES: dict[int, np.dtype] = {
@@ -47,12 +48,12 @@ def stamp(ns: int) -> Any:
     ns = int(ns)
     if ns < 0:
         raise ValueError(f"a ROS stamp must be >= 0 ns, got {ns}")
-    return _types()["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    return _types()["builtin_interfaces/msg/Time"](sec=ns // NS, nanosec=ns % NS)
 
 
 def stamp_to_ns(time_msg: Any) -> int:
     """Integer nanoseconds of a builtin_interfaces/Time."""
-    return int(time_msg.sec) * 1_000_000_000 + int(time_msg.nanosec)
+    return int(time_msg.sec) * NS + int(time_msg.nanosec)
 
 
 def header(ns: int, frame: str) -> Any:
@@ -198,7 +199,7 @@ def tf_message(transforms: Sequence[Any]) -> Any:
 def transform_to_matrix(tf_msg: Any) -> np.ndarray:
     """[4, 4] float64 homogeneous matrix (child -> parent) of a TransformStamped."""
     tr = tf_msg.transform.translation
-    return pose_matrix([tr.x, tr.y, tr.z], quaternion_wxyz(tf_msg.transform.rotation))
+    return pose_matrix_wxyz([tr.x, tr.y, tr.z], quaternion_wxyz(tf_msg.transform.rotation))
 
 
 def odometry(ns: int, translation: Sequence[float], q_wxyz: Sequence[float], linear: Sequence[float],

@@ -26,20 +26,22 @@ from visualization_msgs.msg import Marker, MarkerArray
 from gem_core.classes import CLASS_COLORS, CLASS_NAMES, FREE
 from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, raw_network_image
 from gem_core.gaussians import GaussianWorld
+from gem_core.geometry import pose_matrix_xyzw, quat_wxyz_from_yaw, xyzw_from_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_core.ingest.errors
+from gem_core.ingest.sync import NS
 
 # --- time ------------------------------------------------------------------------------------------
 
 
 def stamp_to_ns(stamp: Time) -> int:
     """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return int(stamp.sec) * NS + int(stamp.nanosec)
 
 
 def ns_to_stamp(ns: int) -> Time:
     """Integer nanoseconds (>= 0) -> builtin_interfaces/Time."""
     ns = max(int(ns), 0)
-    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+    return Time(sec=ns // NS, nanosec=ns % NS)
 
 
 # --- images ----------------------------------------------------------------------------------------
@@ -98,23 +100,6 @@ def camera_info_to_k(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, int]]:
 # --- poses -----------------------------------------------------------------------------------------
 
 
-def pose_matrix(position: tuple[float, float, float], quat_xyzw: tuple[float, float, float, float]) -> np.ndarray:
-    """[4, 4] float64 rigid transform from a translation and an (x, y, z, w) quaternion (normalised here)."""
-    x, y, z, w = quat_xyzw
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not n > 1e-9:
-        raise ValueError(f"zero-length quaternion {quat_xyzw}")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    t = np.eye(4)
-    t[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    t[:3, 3] = position
-    return t
-
-
 def odometry_to_pose(msg: Odometry) -> np.ndarray:
     """odom -> base_link pose of an Odometry message as a [4, 4] float64 transform (base -> odom points).
 
@@ -126,7 +111,7 @@ def odometry_to_pose(msg: Odometry) -> np.ndarray:
     if not all(math.isfinite(v) for v in values):
         raise InputRejected(RejectReason.ODOM_NON_FINITE, f"odometry pose has non-finite values {values}")
     try:
-        return pose_matrix((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+        return pose_matrix_xyzw((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
     except ValueError as exc:
         raise InputRejected(RejectReason.ODOM_NON_FINITE, f"odometry orientation: {exc}") from exc
 
@@ -134,7 +119,7 @@ def odometry_to_pose(msg: Odometry) -> np.ndarray:
 def transform_to_matrix(transform) -> np.ndarray:  # geometry_msgs/Transform
     """geometry_msgs/Transform -> [4, 4] float64 (child -> parent points)."""
     tr, q = transform.translation, transform.rotation
-    return pose_matrix((tr.x, tr.y, tr.z), (q.x, q.y, q.z, q.w))
+    return pose_matrix_xyzw((tr.x, tr.y, tr.z), (q.x, q.y, q.z, q.w))
 
 
 def extrinsics_from_list(values: list[float] | tuple[float, ...], num_cameras: int) -> np.ndarray:
@@ -142,12 +127,8 @@ def extrinsics_from_list(values: list[float] | tuple[float, ...], num_cameras: i
     v = list(values)
     if len(v) != 7 * num_cameras:
         raise ValueError(f"camera extrinsics need 7 values per camera ({7 * num_cameras}), got {len(v)}")
-    return np.stack([pose_matrix(tuple(v[7 * i:7 * i + 3]), tuple(v[7 * i + 3:7 * i + 7]))  # type: ignore[arg-type]
+    return np.stack([pose_matrix_xyzw(v[7 * i:7 * i + 3], v[7 * i + 3:7 * i + 7])
                      for i in range(num_cameras)])
-
-
-def _yaw_to_xyzw(yaw: float) -> tuple[float, float, float, float]:
-    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
 # --- outputs ---------------------------------------------------------------------------------------
@@ -204,7 +185,7 @@ def pose_stamped(header: Header, x: float, y: float, yaw: float) -> PoseStamped:
     """A planar pose (x, y metres, yaw radians) as PoseStamped (z = 0)."""
     msg = PoseStamped(header=header)
     msg.pose.position.x, msg.pose.position.y = float(x), float(y)
-    qx, qy, qz, qw = _yaw_to_xyzw(float(yaw))
+    qx, qy, qz, qw = xyzw_from_wxyz(quat_wxyz_from_yaw(float(yaw))).tolist()
     msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z, msg.pose.orientation.w = qx, qy, qz, qw
     return msg
 
@@ -297,7 +278,7 @@ def gaussian_markers(header: Header, world: GaussianWorld, max_markers: int, min
 
 __all__ = [
     "RejectReason", "InputRejected", "stamp_to_ns", "ns_to_stamp", "decode_compressed_image", "decode_raw_image",
-    "camera_info_to_k", "pose_matrix", "odometry_to_pose", "transform_to_matrix",
+    "camera_info_to_k", "odometry_to_pose", "transform_to_matrix",
     "extrinsics_from_list", "OCCUPANCY_FIELDS", "occupancy_cloud", "read_occupancy_cloud", "pose_stamped",
     "plan_path", "gaussian_world_msg", "gaussian_markers",
 ]

@@ -52,8 +52,10 @@ from gem_core.streaming import Forecast, OccupancyFrame, SourceCamera, Streaming
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
 from gem_ros.diagnostics import DiagnosticLimits, NodeDiagnostics, PipelineSnapshot, Status
-from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, declare_node_params,
-                            horizon_topic_suffix, is_shipped_config, model_config, output_grid)
+from gem_ros.param_declarations import declare_node_params
+from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, is_shipped_config, model_config,
+                            output_grid)
+from gem_ros.topics import horizon_topic_suffix
 from gem_ros.worker import ComputeWorker, EncodeAhead, InferenceWork, WorkItem
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from bags import infer
 from bags import messages as m
 from bags.convert_nuscenes import main as convert_main
 from bags.infer import main as infer_main
-from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, occupancy_topic
+from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, gem_occupancy_topic
 from bags.typestore import bag_typestore
 from gem_core.config import SMALL
 from gem_core.ingest.errors import InputRejected, RejectReason
@@ -132,18 +131,6 @@ def test_feed_rejects_frames_without_odometry() -> None:
     assert all(f.pose is not None for _, frames in runs for f in frames)
 
 
-def test_feed_defaults_are_the_nodes() -> None:
-    pytest.importorskip("rclpy")
-    from gem_ros.params import PARAMETERS
-
-    defaults = FeedConfig()
-    for name in ("sync_tolerance", "history_length", "history_tolerance", "odom_tolerance", "time_jump_threshold"):
-        assert PARAMETERS[name][0] == getattr(defaults, name), name
-    assert PARAMETERS["keyframe_rate"][0] == 1 / defaults.keyframe_period == 1 / SMALL.frame_dt
-    assert PARAMETERS["inference_trigger"][0] == "keyframe" and defaults.keyframes_only
-    assert infer.feed_config(SMALL) == FeedConfig()  # gem-bag-infer runs the node's defaults
-
-
 def test_bag_infer_needs_no_rclpy() -> None:
     code = ("import sys; sys.modules['rclpy'] = None; sys.modules['sensor_msgs'] = None; "
             "import bags.infer, gem_core.ingest.feed, gem_core.streaming")
@@ -173,9 +160,9 @@ def test_bag_infer_writes_forecasts_and_scores(bag: Path, tmp_path: Path, capsys
     with AnyReader([result], default_typestore=bag_typestore()) as reader:
         for conn, ts, raw in reader.messages():
             msgs.setdefault(conn.topic, []).append((ts, reader.deserialize(raw, conn.msgtype)))
-    assert set(msgs) == {occupancy_topic(0.5), occupancy_topic(1.0), GEM_PLAN_TOPIC, GEM_GAUSSIANS_TOPIC}
+    assert set(msgs) == {gem_occupancy_topic(0.5), gem_occupancy_topic(1.0), GEM_PLAN_TOPIC, GEM_GAUSSIANS_TOPIC}
     assert all(len(v) == 1 for v in msgs.values())
-    ts, cloud = msgs[occupancy_topic(1.0)][0]
+    ts, cloud = msgs[gem_occupancy_topic(1.0)][0]
     assert m.stamp_to_ns(cloud.header.stamp) == ts and cloud.header.frame_id == "base_link"
     pts = m.parse_pointcloud2(cloud)
     assert pts.dtype.names == ("x", "y", "z", "label", "probability")

@@ -30,12 +30,13 @@ from rosbags.highlevel import AnyReader
 
 from bags import messages as m
 from bags.infer import InferOptions, run_inference
-from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, occupancy_topic
+from bags.topics import GEM_GAUSSIANS_TOPIC, GEM_PLAN_TOPIC, gem_occupancy_topic
 from bags.typestore import bag_typestore
 from gem_core.config import SMALL, GridConfig
 from gem_core.streaming import StreamingEngine
 from gem_ros.conversions import read_occupancy_cloud, stamp_to_ns
-from gem_tools.demo import HORIZONS, Recorder, replay_topics
+from gem_core.config import FORECAST_HORIZONS as HORIZONS
+from gem_tools.demo import Recorder, replay_topics
 from gem_tools.harness import REPO, TINY_MODEL_ARGS, NodeProcess, private_domain_id, ros_env
 
 BAG = REPO / "bags" / "sample" / "synth_sample"
@@ -86,7 +87,7 @@ def live_forecasts(rec: Recorder) -> dict[int, dict]:
     for h, topic in rec.cloud_topics.items():
         for msg in messages[topic]:
             cloud = read_occupancy_cloud(msg)
-            found.setdefault(stamp_to_ns(msg.header.stamp), {})[occupancy_topic(h)] = sorted_voxels(
+            found.setdefault(stamp_to_ns(msg.header.stamp), {})[gem_occupancy_topic(h)] = sorted_voxels(
                 cloud["xyz"], cloud["label"], cloud["probability"])
     for msg in messages[rec.plan_topic]:
         found.setdefault(stamp_to_ns(msg.header.stamp), {})["plan"] = plan_arrays(
@@ -157,7 +158,7 @@ def test_same_occupancy_at_every_horizon(both) -> None:
     voxels = 0
     for stamp, got in live.items():
         for h in HORIZONS:
-            topic = occupancy_topic(h)
+            topic = gem_occupancy_topic(h)
             (xyz_l, lab_l, p_l), (xyz_o, lab_o, p_o) = got[topic], offline[stamp][topic]
             assert xyz_l.shape == xyz_o.shape, f"{stamp}: {topic} has {len(xyz_l)} voxels live, {len(xyz_o)} offline"
             np.testing.assert_array_equal(xyz_l, xyz_o)

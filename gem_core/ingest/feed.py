@@ -50,7 +50,7 @@ from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffe
 
 @dataclass(frozen=True)
 class FeedConfig:
-    """The ingestion parameters; the defaults are gem_node's (tests/test_bags_infer.py checks they agree).
+    """The ingestion parameters; their defaults are gem_node's (gem_ros.params takes them from here).
 
     Attributes:
         num_cameras: N cameras per frame, in the model's camera order.

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gem_core.data.nuscenes import CAMERA_CHANNELS
+from gem_core.ingest.tf_tree import OPTICAL_IN_BODY
+from gem_core.sensors import CAMERA_CHANNELS
 
 # channel: (x, y, z) m in the ego frame, yaw (deg, 0 = forward, + = left), focal length at 1600 px width.
 _CAMERA_MOUNTS: dict[str, tuple[tuple[float, float, float], float, float]] = {
@@ -22,35 +23,12 @@ _CAMERA_MOUNTS: dict[str, tuple[tuple[float, float, float], float, float]] = {
     "CAM_BACK_LEFT": ((1.04, 0.48, 1.56), 110.0, 1256.0),
     "CAM_BACK_RIGHT": ((1.04, -0.48, 1.56), -110.0, 1259.0),
 }
-# Camera axes (x right, y down, z forward) expressed in a forward-looking ego frame (x fwd, y left, z up).
-_CAM_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def rotz(yaw: float) -> np.ndarray:
     """[3, 3] rotation about +z by ``yaw`` radians."""
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotmat_to_quat_wxyz(r: np.ndarray) -> list[float]:
-    """Quaternion (w, x, y, z), w ≥ 0, of a rotation matrix [3, 3] (Shepperd's method)."""
-    m = r
-    tr = np.trace(m)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, 0.0]
-        q[0] = (m[k, j] - m[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (m[j, i] + m[i, j]) / s
-        q[1 + k] = (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    q = q / np.linalg.norm(q)
-    return (q if q[0] >= 0 else -q).tolist()
 
 
 @dataclass(frozen=True)
@@ -98,7 +76,7 @@ def make_cameras(width: int, height: int) -> tuple[Camera, ...]:
         (x, y, z), yaw_deg, f = _CAMERA_MOUNTS[channel]
         k = np.array([[f * scale_x, 0.0, 0.5 * width], [0.0, f * scale_y, 0.5 * height], [0.0, 0.0, 1.0]])
         t = np.eye(4)
-        t[:3, :3] = rotz(np.deg2rad(yaw_deg)) @ _CAM_AXES
+        t[:3, :3] = rotz(np.deg2rad(yaw_deg)) @ OPTICAL_IN_BODY  # camera axes (REP 103) in the yawed body
         t[:3, 3] = (x, y, z)
         cams.append(Camera(channel, width, height, k, t))
     return tuple(cams)
@@ -113,4 +91,4 @@ def make_lidar(rings: int = 32, azimuths: int = 720, max_range: float = 70.0) ->
     return Lidar(sensor_to_ego=t, elevations=elev, azimuths=azimuths, max_range=max_range)
 
 
-__all__ = ["Camera", "Lidar", "make_cameras", "make_lidar", "rotz", "rotmat_to_quat_wxyz"]
+__all__ = ["Camera", "Lidar", "make_cameras", "make_lidar", "rotz"]
