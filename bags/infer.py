@@ -54,6 +54,7 @@ from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_core.ingest.sync import NS
 from gem_core.ingest.tf_tree import StaticTransforms
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
+from gem_core.ort_encoder import ENCODER_RUNTIMES
 from gem_core.streaming import SourceCamera, StreamingEngine
 from gem_ros.topics import (BASE_FRAME, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic,
                             compressed_image_topic, frame_id, optical_frame_id, raw_image_topic)
@@ -397,13 +398,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", type=Path, help="GEM checkpoint; without one a randomly initialised model runs "
                                                    "(pipeline check only)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="SMALL", help="model preset (default %(default)s)")
-    p.add_argument("--horizons", type=float, nargs="+", default=[0.5, 1.0, 1.5, 2.0, 2.5, 3.0], metavar="S",
+    p.add_argument("--horizons", type=float, nargs="+", default=list(FORECAST_HORIZONS), metavar="S",
                    help="forecast times to publish, s")
     p.add_argument("--min-probability", type=float, default=0.5, help="occupancy threshold of the clouds")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--encoder-precision", choices=ENCODER_PRECISIONS, default="float32",
                    help="image encoder dtype (default %(default)s: exact; 'auto' = bfloat16 on CPUs with AMX, "
                         "as the live node does)")
+    p.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="auto",
+                   help="what runs the image encoder (default %(default)s: ONNX Runtime on CPUs without AMX for a "
+                        "float32 encoder, else PyTorch; as gem_node's parameter encoder_runtime)")
     p.add_argument("--max-inferences", type=int, default=0, help="stop after N forecasts (0 = all)")
     p.add_argument("--occ3d-root", type=Path, help="score against this Occ3D-nuScenes folder's labels of the bag's "
                    "scene (gts/, annotations.json) instead of the bag's /occ3d/ground_truth")
@@ -427,7 +431,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.warn("no --checkpoint: running a randomly initialised GEM (the forecasts are meaningless)",
                           stacklevel=1)
         engine = StreamingEngine.load(cfg, str(args.checkpoint or ""), args.device, args.encoder_precision,
-                                      grid=OCC3D_GRID)
+                                      grid=OCC3D_GRID, encoder_runtime=args.encoder_runtime)
         opts = InferOptions(tuple(args.horizons), args.min_probability, args.max_inferences, not args.quiet)
         occ3d = Occ3DLocator(args.occ3d_root) if args.occ3d_root is not None else None
         path, count, report = run_inference(args.bag, args.out, engine, opts, args.overwrite, occ3d)

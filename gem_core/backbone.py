@@ -229,6 +229,11 @@ def _cpu_has(probe: str) -> bool:
         return False
 
 
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX tiles (Sapphire Rapids and later), where bfloat16 convolutions are fast."""
+    return _cpu_has("_is_amx_tile_supported")
+
+
 def encoder_inference_dtype(precision: str, device: torch.device | str) -> torch.dtype:
     """The encoder's inference dtype for a precision setting ("auto", "float32" or "bfloat16") on ``device``.
 
@@ -245,7 +250,7 @@ def encoder_inference_dtype(precision: str, device: torch.device | str) -> torch
     if precision == "float32":
         return torch.float32
     if precision == "auto":
-        return torch.bfloat16 if dev.type == "cpu" and _cpu_has("_is_amx_tile_supported") else torch.float32
+        return torch.bfloat16 if dev.type == "cpu" and cpu_has_amx() else torch.float32
     if dev.type == "cpu" and not (_cpu_has("_is_avx512_bf16_supported") or _cpu_has("_is_amx_tile_supported")):
         raise ValueError("encoder precision bfloat16: this CPU has neither AVX-512-BF16 nor AMX")
     return torch.bfloat16
@@ -318,5 +323,5 @@ class ImageEncoder(nn.Module):
         return FrameFeatures(levels=levels, strides=self.strides, image_size=(h, w))
 
 
-__all__ = ["ENCODER_PRECISIONS", "encoder_inference_dtype", "IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock",
+__all__ = ["ENCODER_PRECISIONS", "cpu_has_amx", "encoder_inference_dtype", "IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock",
            "Bottleneck", "ResNet", "FPN", "FrameFeatures", "ImageEncoder"]

@@ -38,6 +38,7 @@ from gem_core.ingest.errors import InputRejected, RejectReason
 from gem_core.ingest.sync import NS, SyncedFrame
 from gem_core.ingest.tf_tree import planar_pose_matrix, transform_points
 from gem_core.model import GEM, GEMInput
+from gem_core.ort_encoder import OnnxEncoder, choose_encoder_runtime
 from gem_core.runtime import TracedStreamer
 from gem_core.splat import splat_sparse
 
@@ -139,13 +140,18 @@ class StreamingEngine:
         splat_backend: gem_core splat backend ("auto", "cpp", "torch").
         runtime: "eager", or "torchscript" (traced at construction and checked against eager; if tracing
             or the check fails, eager is used and ``runtime_note`` says why).
+        encoder_runtime: "torch" (the model's encoder, run as ``runtime`` says), "onnxruntime"
+            (:class:`gem_core.ort_encoder.OnnxEncoder`, float32 CPU, checked against PyTorch at construction)
+            or "auto" (:func:`gem_core.ort_encoder.choose_encoder_runtime`: ONNX Runtime on CPUs without AMX).
+            ``encoder_runtime`` / ``encoder_note`` say what runs and why; an ONNX encoder that fails its
+            export or check falls back to PyTorch, and the note says so.
 
     Raises:
-        ValueError: an unknown runtime.
+        ValueError: an unknown runtime, or an encoder runtime that cannot run here (see choose_encoder_runtime).
     """
 
     def __init__(self, model: GEM, grid: GridConfig | None = None, splat_backend: str = "auto",
-                 runtime: str = "eager") -> None:
+                 runtime: str = "eager", encoder_runtime: str = "torch") -> None:
         if runtime not in RUNTIMES:
             raise ValueError(f"unknown network runtime {runtime!r}: 'torchscript' or 'eager'")
         self.model = model.eval()
@@ -164,10 +170,20 @@ class StreamingEngine:
                 self.runtime = "torchscript"
             except (RuntimeError, ValueError) as exc:  # the tracer's errors, or traced != eager
                 self.runtime_note = f"TorchScript unavailable ({type(exc).__name__}: {exc}); running eager"
+        self.onnx_encoder: OnnxEncoder | None = None
+        self.encoder_runtime, self.encoder_note = choose_encoder_runtime(encoder_runtime, self.device,
+                                                                         self.encoder_dtype)
+        if self.encoder_runtime == "onnxruntime":
+            try:
+                self.onnx_encoder = OnnxEncoder(self.model.encoder, self.cfg.num_cameras, self.cfg.image_size)
+            except (RuntimeError, ValueError, ImportError) as exc:  # export / session errors, or ONNX != torch
+                self.encoder_runtime = "torch"
+                self.encoder_note = f"ONNX Runtime encoder unavailable ({type(exc).__name__}: {exc}); running torch"
 
     @classmethod
     def load(cls, cfg: ModelConfig, checkpoint: str, device: str, encoder_precision: str = "float32",
-             grid: GridConfig | None = None, splat_backend: str = "auto", runtime: str = "eager") -> StreamingEngine:
+             grid: GridConfig | None = None, splat_backend: str = "auto", runtime: str = "eager",
+             encoder_runtime: str = "torch") -> StreamingEngine:
         """The engine of a gem-train checkpoint, or of a randomly initialised GEM (seed 0) for ``checkpoint=""``.
 
         Args:
@@ -175,7 +191,7 @@ class StreamingEngine:
             checkpoint: path, or "" (``randomly_initialised`` is then True).
             device: torch device string.
             encoder_precision: "float32", "bfloat16" or "auto" (gem_core.backbone.encoder_inference_dtype).
-            grid, splat_backend, runtime: as for the constructor.
+            grid, splat_backend, runtime, encoder_runtime: as for the constructor.
 
         Raises:
             ValueError / FileNotFoundError: the checkpoint does not exist or does not match ``cfg``, or the
@@ -188,7 +204,7 @@ class StreamingEngine:
             torch.manual_seed(0)
             model = GEM(cfg).to(dev)
         model.encoder.set_inference_dtype(encoder_inference_dtype(encoder_precision, dev))
-        engine = cls(model, grid, splat_backend, runtime)
+        engine = cls(model, grid, splat_backend, runtime, encoder_runtime)
         engine.randomly_initialised = not checkpoint
         return engine
 
@@ -238,7 +254,7 @@ class StreamingEngine:
                 if not f.cache.decoded:
                     raise ValueError(f"frame {f.stamp_ns / NS:.3f} s is not decoded: call decode() first")
                 images = images_to_tensor(f.cache.rgb)[None].to(self.device)            # [1, N, 3, H, W]
-                f.cache.features = (self.traced or self.model).encode(images)
+                f.cache.features = (self.onnx_encoder or self.traced or self.model).encode(images)
 
     # --- per forecast ----------------------------------------------------------------------------------
     def model_input(self, frames: Sequence[SyncedFrame], cam_to_ego: np.ndarray) -> GEMInput:

@@ -106,6 +106,8 @@ class GemNode(Node):
         self.engine: StreamingEngine = self.worker.start()
         if self.engine.runtime_note:
             log.warning(self.engine.runtime_note)
+        if self.engine.encoder_note.startswith("ONNX Runtime encoder unavailable"):
+            log.warning(self.engine.encoder_note)
         if self.engine.randomly_initialised:
             why = ("the shipped model models/gem_small_synth.pt is not installed" if is_shipped_config(self.p)
                    else f"the shipped model fits only preset SMALL without overrides (this node: preset "
@@ -188,14 +190,15 @@ class GemNode(Node):
                  + (f" (sha256 {self.checkpoint_sha256[:16]})" if self.checkpoint_sha256 else "")
                  + (f", model card {self.model_card}" if self.model_card else ""))
         log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
-                 f"device {self.p.device} (encoder {str(self.engine.encoder_dtype).removeprefix('torch.')}, "
-                 f"{self.engine.runtime}), "
+                 f"device {self.p.device} (encoder {str(self.engine.encoder_dtype).removeprefix('torch.')} on "
+                 f"{self.engine.encoder_runtime} [{self.engine.encoder_note}], network {self.engine.runtime}), "
                  f"trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
 
     def _make_engine(self) -> StreamingEngine:
         """The engine of the node's parameters (built on the compute thread)."""
         return StreamingEngine.load(self.cfg, self.p.checkpoint, self.p.device, self.p.encoder_precision,
-                                    output_grid(self.p), self.p.splat_backend, self.p.network_runtime)
+                                    output_grid(self.p), self.p.splat_backend, self.p.network_runtime,
+                                    self.p.encoder_runtime)
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         """``ros2 param set`` on a run-time parameter (gem_ros.params.RUNTIME_PARAMETERS): validated as at
@@ -534,6 +537,8 @@ class GemNode(Node):
                 "last_outputs": ",".join(self.last_outputs),
                 "last_stage_ms": ",".join(f"{k}={v * 1e3:.0f}" for k, v in self.last_stages.items()),
                 "encoder_dtype": str(self.engine.encoder_dtype).removeprefix("torch."),
+                "encoder_runtime": self.engine.encoder_runtime,
+                "encoder_runtime_reason": self.engine.encoder_note,
                 "network_runtime": self.engine.runtime,
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_labels, self.extrinsics_source)),

@@ -30,6 +30,7 @@ from gem_core.config import FORECAST_HORIZONS, PRESETS, GridConfig, ModelConfig
 from gem_core.data.synth.rig import make_cameras
 from gem_core.geometry import quat_wxyz_from_rotation, xyzw_from_wxyz
 from gem_core.ingest.feed import FeedConfig
+from gem_core.ort_encoder import ENCODER_RUNTIMES, choose_encoder_runtime
 from gem_core.ingest.odometry import OdometryLimits
 from gem_ros.topics import (BASE_FRAME, CAMERA_NAMES, ODOM_FRAME, ODOM_TOPIC, camera_info_topic,
                             compressed_image_topic, horizon_topic_suffix, optical_frame_id, raw_image_topic)
@@ -125,6 +126,11 @@ class NodeParams:
     encoder_precision: str = _param(
         "auto", "Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, else float32), 'float32' or "
         "'bfloat16'. The refiner, heads and splat always run in float32.")
+    encoder_runtime: str = _param(
+        "auto", "What runs the image encoder: 'auto' (ONNX Runtime on a CPU without AMX when the encoder runs "
+        "float32, else PyTorch; the choice and its reason are in the start-up log and /diagnostics), 'torch' "
+        "(the model's encoder, run as network_runtime says) or 'onnxruntime' (float32, CPU; checked against "
+        "PyTorch at start-up).")
     network_runtime: str = _param(
         "torchscript", "How the network runs: 'torchscript' (encoder and refiner traced once at start-up, a few "
         "seconds, and checked against eager; they then run in C++ without taking Python's GIL per op) or "
@@ -362,6 +368,9 @@ def validate(values: dict[str, object]) -> NodeParams:
     if v["network_runtime"] not in NETWORK_RUNTIMES:
         raise ParameterError(f"parameter 'network_runtime' must be one of {NETWORK_RUNTIMES}, "
                              f"got {v['network_runtime']!r}")
+    if v["encoder_runtime"] not in ENCODER_RUNTIMES:
+        raise ParameterError(f"parameter 'encoder_runtime' must be one of {ENCODER_RUNTIMES}, "
+                             f"got {v['encoder_runtime']!r}")
     if v["splat_backend"] not in SPLAT_BACKENDS:
         raise ParameterError(f"parameter 'splat_backend' must be one of {SPLAT_BACKENDS}, got {v['splat_backend']!r}")
     device = str(v["device"])
@@ -370,9 +379,13 @@ def validate(values: dict[str, object]) -> NodeParams:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise ParameterError(f"parameter 'device' is {device!r} but torch sees no CUDA device")
     try:
-        encoder_inference_dtype(str(v["encoder_precision"]), device)
+        encoder_dtype = encoder_inference_dtype(str(v["encoder_precision"]), device)
     except ValueError as exc:
         raise ParameterError(f"parameter 'encoder_precision': {exc}") from None
+    try:
+        choose_encoder_runtime(str(v["encoder_runtime"]), device, encoder_dtype)
+    except ValueError as exc:
+        raise ParameterError(f"parameter 'encoder_runtime': {exc}") from None
     for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
                 "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period",
                 "odom_max_position", "odom_max_speed", "odom_max_yaw_rate", "odom_relocalise_after",

@@ -18,6 +18,7 @@ from nav_msgs.msg import Path
 
 from gem_core.ingest.sync import NS
 from gem_core.backbone import encoder_inference_dtype
+from gem_core.ort_encoder import choose_encoder_runtime
 from gem_tools.harness import (TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
                              private_domain_id)
 from gem_ros.topics import CAMERA_NAMES
@@ -91,6 +92,10 @@ def test_startup_settings_are_reported(graph: Graph) -> None:
     # encoder_precision: auto (default) -> bfloat16 exactly where this CPU has AMX, reported as such.
     expected = str(encoder_inference_dtype("auto", "cpu")).removeprefix("torch.")
     assert diag["encoder_dtype"] == expected, diag
+    # encoder_runtime: auto (default) -> ONNX Runtime exactly where a float32 encoder runs on a CPU without AMX
+    # (its check against PyTorch passed), with the reason.
+    expected_runtime, reason = choose_encoder_runtime("auto", "cpu", encoder_inference_dtype("auto", "cpu"))
+    assert (diag["encoder_runtime"], diag["encoder_runtime_reason"]) == (expected_runtime, reason), diag
     # python_switch_interval (default 0.1 ms) is applied by gem_node's main to its process.
     assert float(diag["python_switch_interval_s"]) == 0.0001, diag
     # network_runtime: torchscript (default): the traced graphs passed their check against eager.

@@ -5,8 +5,10 @@ probabilities at every horizon, the same plan (K + 1 poses with yaw, every pose 
 and the same Gaussian world.
 
 Both run the same model (the test harness's tiny SMALL: 256 Gaussians, 64 x 112 images, seed-0 weights,
-float32 encoder, eager, torch splat, one thread, the exact splat: the node's ``splat_min_alpha`` set to 0 as
-gem-bag-infer's) through :class:`gem_core.streaming.StreamingEngine` and the same ingestion policy (:class:`gem_core.ingest.feed.KeyframeFeed`). Replay timing decides only which
+float32 encoder run by ONNX Runtime (the default where a CPU has no AMX, so that every machine runs it in a
+live node once), eager, torch splat, one thread, the exact splat: the node's ``splat_min_alpha`` set to 0 as
+gem-bag-infer's) through :class:`gem_core.streaming.StreamingEngine` and the same ingestion policy
+(:class:`gem_core.ingest.feed.KeyframeFeed`). Replay timing decides only which
 keyframes the live node gets to forecast (it skips a keyframe when the previous inference is still running,
 INFERENCE_BUSY), not which frames are keyframes: so the node's forecasts are matched to the offline ones by
 observation stamp, every live observation must be one the offline tool forecast too, and at least half of
@@ -45,6 +47,7 @@ MIN_PROBABILITY = 0.05
 TINY_CFG = replace(SMALL, num_gaussians=256, image_size=(64, 112))
 TINY_GRID = GridConfig(x_range=(-16.0, 16.0), y_range=(-16.0, 16.0), z_range=(-1.0, 5.4), voxel_size=0.8)
 NODE_ARGS = (*TINY_MODEL_ARGS, "-p", "encoder_precision:=float32", "-p", "network_runtime:=eager",
+             "-p", "encoder_runtime:=onnxruntime",
              "-p", f"min_probability:={MIN_PROBABILITY}", "-p", "splat_min_alpha:=0.0", "-p", "publish_markers:=false",
              "-p", "max_world_age:=600.0")
 
@@ -57,7 +60,8 @@ def offline_forecasts(out: Path) -> dict[int, dict]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the node (num_threads:=1): the same reduction order in every kernel
     try:
-        engine = StreamingEngine.load(TINY_CFG, "", "cpu", "float32", grid=TINY_GRID, splat_backend="torch")
+        engine = StreamingEngine.load(TINY_CFG, "", "cpu", "float32", grid=TINY_GRID, splat_backend="torch",
+                                      encoder_runtime="onnxruntime")
         opts = InferOptions(HORIZONS, MIN_PROBABILITY, progress=False, score=False)
         _, count, _ = run_inference(BAG, out, engine, opts)
     finally:

@@ -75,6 +75,11 @@ gem_node:
     # Image encoder compute dtype: 'auto' (bfloat16 on CPUs with AMX, else float32), 'float32' or 'bfloat16'.
     # The refiner, heads and splat always run in float32.
     encoder_precision: auto
+    # What runs the image encoder: 'auto' (ONNX Runtime on a CPU without AMX when the encoder runs float32,
+    # else PyTorch; the choice and its reason are in the start-up log and /diagnostics), 'torch' (the model's
+    # encoder, run as network_runtime says) or 'onnxruntime' (float32, CPU; checked against PyTorch at
+    # start-up).
+    encoder_runtime: auto
     # How the network runs: 'torchscript' (encoder and refiner traced once at start-up, a few seconds, and
     # checked against eager; they then run in C++ without taking Python's GIL per op) or 'eager' (plain
     # PyTorch, the reference).
