@@ -95,6 +95,10 @@ def project_to_frame(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, ego
 def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, level_weights: Tensor) -> Tensor:
     """Bilinear samples of the FPN levels, averaged over the cameras that see each point, levels weighted.
 
+    Without autograd (inference) the samples are taken only where a camera sees the point
+    (:func:`sample_visible_features`: each point is seen by one or two of six cameras, so ~5x fewer bilinear
+    taps, the same values up to float rounding); with autograd every camera is sampled (below).
+
     Args:
         features: levels [B, N, C, H_l, W_l].
         grid: [B, N, S, 2] grid_sample coordinates.
@@ -105,6 +109,8 @@ def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, 
         [B, C, S] (channels first) Σ_l w_l · mean over valid cameras of the bilinear sample; zero where no
         camera sees the point.
     """
+    if not torch.is_grad_enabled():
+        return sample_visible_features(features, grid, valid, level_weights)
     b, n, s, _ = grid.shape
     mask = valid.to(grid.dtype)  # [B, N, S]
     camera_weight = mask / mask.sum(1, keepdim=True).clamp_min(1.0)  # [B, N, S]
@@ -119,6 +125,42 @@ def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, 
         out = term if out is None else out + term
     assert out is not None
     return out
+
+
+def sample_visible_features(features: FrameFeatures, grid: Tensor, valid: Tensor, level_weights: Tensor) -> Tensor:
+    """`sample_image_features` sampling only the (camera, point) pairs where the camera sees the point.
+
+    The B·N camera images of a level are stacked into one tall image, each followed by one zero row (so that a
+    bilinear tap past a camera's bottom edge reads zero, as grid_sample's zero padding does, not the next
+    camera's top row), and the visible pairs are sampled from it in one grid_sample call; each sample, weighted
+    by its camera share and level weight, is summed into its point (``index_add_``). Same arguments and result.
+    """
+    b, n, s, _ = grid.shape
+    mask = valid.to(grid.dtype)
+    camera_weight = (mask / mask.sum(1, keepdim=True).clamp_min(1.0)).reshape(-1)  # [B·N·S]
+    pair = valid.reshape(-1).nonzero().squeeze(1)                                   # [V] into B·N·S
+    image = torch.div(pair, s, rounding_mode="floor")                               # [V] b·N + camera
+    point = torch.div(image, n, rounding_mode="floor") * s + pair % s               # [V] b·S + point
+    g = grid.reshape(-1, 2).index_select(0, pair)                                   # [V, 2]
+    w_cam = camera_weight.index_select(0, pair)                                     # [V]
+    w_level = level_weights.reshape(b * s, -1).index_select(0, point)                # [V, L]
+    total: Tensor | None = None                                                     # [C, V] over the levels
+    for li, level in enumerate(features.levels):
+        c, hl, wl = level.shape[2:]
+        rows = hl + 1
+        tall = F.pad(level.reshape(b * n, c, hl, wl), (0, 0, 0, 1))                # [B·N, C, H_l + 1, W_l]
+        tall = tall.transpose(0, 1).reshape(1, c, b * n * rows, wl)
+        # the row in the camera's own level, clamped to [-1, H_l] (beyond, every tap is zero padding either
+        # way), then moved into its band of the tall image
+        y = ((g[:, 1] + 1.0) * (hl / 2.0) - 0.5).clamp(-1.0, float(hl)) + image.to(g.dtype) * rows
+        gy = (y + 0.5) * (2.0 / (b * n * rows)) - 1.0
+        taps = F.grid_sample(tall, torch.stack([g[:, 0], gy], -1).view(1, 1, -1, 2), mode="bilinear",
+                             padding_mode="zeros", align_corners=False).view(c, -1)   # [C, V]
+        term = taps * (w_cam * w_level[:, li])
+        total = term if total is None else total + term
+    assert total is not None
+    out = grid.new_zeros(b * s, total.shape[0]).index_add_(0, point, total.t())      # [B·S, C]
+    return out.view(b, s, -1).permute(0, 2, 1)                                      # [B, C, S]
 
 
 def sample_image_features_reference(features: FrameFeatures, grid: Tensor, valid: Tensor,
@@ -347,6 +389,7 @@ class RefinerBlock(nn.Module):
 
 __all__ = [
     "anchor_bounds", "anchors_from_logits", "logits_from_anchors", "project_to_frame", "sample_image_features",
+    "sample_visible_features",
     "sample_image_features_reference", "AdaptiveMixing", "SpatioTemporalSampler", "MultiheadAttentionBlock",
     "InducedAttention", "RefinerBlock",
 ]

@@ -15,7 +15,8 @@ from gem_core.config import PAPER, SMALL
 from gem_core.geometry import invert_transform, make_transform, quat_wxyz_from_yaw, transform_points
 from gem_core.heads import dynamic_weight, ego_induced_velocity, plan_pose_at
 from gem_core.model import GEM, GEMInput
-from gem_core.refiner import project_to_frame, sample_image_features, sample_image_features_reference
+from gem_core.refiner import (project_to_frame, sample_image_features, sample_image_features_reference,
+                              sample_visible_features)
 
 TINY = (64, 96)  # (H, W) image size for the fast tests
 # SMALL with fewer Gaussians/latents so that the many small tests stay fast on 2 shared cores.
@@ -82,6 +83,29 @@ def test_resnet_load_rejects_wrong_depth_and_missing_file(tmp_path) -> None:
         ResNet(34).load_pretrained(path)
     with pytest.raises(FileNotFoundError, match="nothing.pth"):
         ResNet(18).load_pretrained(tmp_path / "nothing.pth")
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("b,n,s", [(1, 1, 5), (2, 3, 7), (1, 6, 300)])
+def test_visible_pair_sampler_matches_reference(b: int, n: int, s: int, dtype: torch.dtype) -> None:
+    """The inference sampler (only the cameras that see a point) against the per-camera loop, with points on and
+    past every image edge, where a tap must read zero padding and never the neighbouring camera's pixels."""
+    gen = torch.Generator().manual_seed(b * 100 + n + s)
+    levels = (torch.randn(b, n, 4, 6, 9, generator=gen, dtype=dtype) + 3.0,   # no zero-mean cancellation
+              torch.randn(b, n, 4, 3, 5, generator=gen, dtype=dtype) + 3.0)
+    feats = FrameFeatures(levels=levels, strides=(8, 16), image_size=(48, 72))
+    grid = torch.rand(b, n, s, 2, generator=gen, dtype=dtype) * 2.4 - 1.2
+    edges = torch.tensor([-1.0, -0.99, 0.97, 1.0, 1.1, -1.15], dtype=dtype)   # rows and columns at the borders
+    grid[..., : len(edges), 1] = edges[: min(s, len(edges))]
+    grid[..., -len(edges):, 0] = edges[-min(s, len(edges)):]
+    valid = torch.rand(b, n, s, generator=gen) > 0.5
+    level_weights = torch.rand(b, s, 2, generator=gen, dtype=dtype).softmax(-1)
+    with torch.no_grad():
+        fast = sample_image_features(feats, grid, valid, level_weights)        # dispatches to the visible pairs
+    torch.testing.assert_close(fast, sample_visible_features(feats, grid, valid, level_weights))
+    reference = sample_image_features_reference(feats, grid, valid, level_weights)
+    tol = {} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-5}
+    torch.testing.assert_close(fast, reference, **tol)
 
 
 @pytest.mark.parametrize("b,n,s", [(1, 1, 5), (2, 3, 7)])
