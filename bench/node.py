@@ -120,8 +120,16 @@ def main(argv: list[str] | None = None) -> int:
         node_latency: dict[str, float] = {}          # inference count -> the node's own latency (diagnostics)
         marks = {"e2e": 0, "service": 0, "stages": set()}  # where the current report interval starts
         stage_ms: dict[str, dict[str, float]] = {}   # stage -> inference count -> ms (diagnostics)
+        with_history: set[tuple[int, int]] = set()   # (pass, stamp) of keyframes with 2 s of history in their pass
+        forecast: set[tuple[int, int]] = set()       # ... of those whose every cloud arrived
+        query_parts: dict[str, dict[str, float]] = {}  # wait / compute / reply -> call -> ms (diagnostics)
+        sent_pass: dict[int, int] = {}               # stamp -> the pass of the loop it was last sent in
+        history_frames = int(round(2.0 * 2)) + 1     # 2 s of history at the model's 2 Hz keyframes, this one included
         while time.monotonic() - start < args.duration:
             stamp = stamps[k % len(stamps)]
+            sent_pass[stamp] = k // len(stamps)
+            if k % len(stamps) >= history_frames - 1:
+                with_history.add((k // len(stamps), stamp))
             probe.publish_frame(rig, stamp, images=encoded[stamp], gap_s=args.camera_gap)
             sent[stamp] = time.monotonic()
             seen.discard(stamp)          # a looped stamp is a new observation
@@ -142,9 +150,13 @@ def main(argv: list[str] | None = None) -> int:
                     if obs in sent and obs not in seen:
                         e2e.append(max(got.values()) - sent[obs])
                         seen.add(obs)
+                        forecast.add((sent_pass[obs], obs))
                     del arrivals[obs]
             for msg in diags:
                 values = diagnostic_values(msg)
+                for item in filter(None, values.get("last_query_ms", "").split(",")):
+                    name, ms = item.split("=")
+                    query_parts.setdefault(name, {})[values.get("query_calls", str(len(service)))] = float(ms)
                 if values.get("last_latency_ms"):
                     node_latency[values.get("inferences", "")] = float(values["last_latency_ms"]) / 1e3
                     for item in filter(None, values.get("last_stage_ms", "").split(",")):
@@ -186,12 +198,18 @@ def main(argv: list[str] | None = None) -> int:
         report({"final": True, "preset": args.preset, "duration_s": args.duration,
                 "machine_probe_ms": probe_ms, "machine_probe_ms_end": probe_end_ms, "keyframes_sent": k,
                 "forecasts_measured": len(e2e),
+                # keyframes sent with 2 s of history in their pass of the loop, and how many of them were forecast
+                # (every horizon's cloud received); the last few may still be in flight when the run ends
+                "keyframes_with_history": len(with_history), "keyframes_forecast": len(forecast & with_history),
                 "e2e_ms_mean": round(statistics.fmean(e2e) * 1e3, 1) if e2e else None,
                 "e2e_ms_p50": round(_pct(e2e, 0.5) * 1e3, 1), "e2e_ms_p95": round(_pct(e2e, 0.95) * 1e3, 1),
                 "node_inferences": len(node_latency),
                 "node_latency_ms_p50": round(_pct(list(node_latency.values()), 0.5) * 1e3, 1),
                 "node_stage_ms_p50": {k: round(_pct(list(v.values()), 0.5), 1) for k, v in stage_ms.items()},
                 "service_calls": len(service),
+                # the node's split of its last answered query, sampled once per diagnostics message
+                "node_query_ms_p50": {k: round(_pct(list(v.values()), 0.5), 1) for k, v in query_parts.items()},
+                "node_query_ms_p95": {k: round(_pct(list(v.values()), 0.95), 1) for k, v in query_parts.items()},
                 "service_ms_p50": round(_pct(service, 0.5) * 1e3, 1), "service_ms_p95": round(_pct(service, 0.95) * 1e3, 1),
                 "rss_first_mib": round(rss[0][1] / 1024, 1) if rss else None,
                 "rss_last_mib": round(rss[-1][1] / 1024, 1) if rss else None,

@@ -142,6 +142,7 @@ class GemNode(Node):
         self.forecast: Forecast | None = None
         self.last_outputs: list[str] = []         # what the last inference computed and published
         self.last_stages: dict[str, float] = {}   # seconds per stage of the last inference
+        self.last_query_ms: dict[str, float] = {}  # ms: wait / compute / reply of the last answered query
         # /diagnostics levels say how things are now: counters are looked at over the last diagnostics_window
         self.diagnostics = NodeDiagnostics(self.camera_labels, self.p.diagnostics_window)
         self.checkpoint_sha256 = _file_sha256(self.p.checkpoint)
@@ -423,6 +424,7 @@ class GemNode(Node):
 
     # --- service ---------------------------------------------------------------------------------------
     def _on_query(self, request, response):
+        called = time.monotonic()
         with self.lock:
             forecast = self.forecast
         response.success = False
@@ -453,11 +455,14 @@ class GemNode(Node):
             return response
         engine, min_alpha, frame = self.engine, self.p.splat_min_alpha, self.p.output_frame
         where = OccupancyFrame.ODOM if frame != self.p.base_frame else OccupancyFrame.OBSERVATION
-        job = self.worker.submit(lambda: (engine.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha,
-                                                           frame=where)[0],
-                                          engine.plan_pose(forecast, t)))
+        def answer() -> tuple:
+            started = time.monotonic()
+            voxels = engine.occupancy(forecast, [t], min_p, classes or None, min_alpha=min_alpha, frame=where)[0]
+            return voxels, engine.plan_pose(forecast, t), started, time.monotonic()
+
+        job = self.worker.submit(answer)
         try:
-            (centres, labels, prob), pose = job.result(timeout=self.p.query_timeout)
+            (centres, labels, prob), pose, started, computed = job.result(timeout=self.p.query_timeout)
         except TimeoutError:
             job.cancel()
             response.message = f"the compute thread did not answer within query_timeout = {self.p.query_timeout} s"
@@ -473,6 +478,9 @@ class GemNode(Node):
         response.time_from_observation = t
         response.success = True
         response.message = ""
+        # where a query's time goes (ms): waiting for the compute thread, slicing + splatting, the reply's cloud
+        self.last_query_ms = {"wait": (started - called) * 1e3, "compute": (computed - started) * 1e3,
+                              "reply": (time.monotonic() - computed) * 1e3}
         return response
 
     # --- freshness -------------------------------------------------------------------------------------
@@ -536,6 +544,7 @@ class GemNode(Node):
                 "stale_cameras": ",".join(self.stale_cameras()),
                 "last_outputs": ",".join(self.last_outputs),
                 "last_stage_ms": ",".join(f"{k}={v * 1e3:.0f}" for k, v in self.last_stages.items()),
+                "last_query_ms": ",".join(f"{k}={v:.1f}" for k, v in self.last_query_ms.items()),
                 "encoder_dtype": str(self.engine.encoder_dtype).removeprefix("torch."),
                 "encoder_runtime": self.engine.encoder_runtime,
                 "encoder_runtime_reason": self.engine.encoder_note,
