@@ -29,6 +29,7 @@ import json
 import random
 import statistics
 import time
+from pathlib import Path
 
 from gem_msgs.srv import QueryOccupancy
 from sensor_msgs.msg import PointCloud2
@@ -83,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="extra gem_node parameter (repeatable), e.g. --param num_threads:=1")
     ap.add_argument("--interval", type=float, default=30.0, help="s between reports")
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
+    ap.add_argument("--samples", type=Path, help="also write every measurement (wall time since the start, kind, "
+                    "ms) to this JSON-lines file, to see when the slow ones happened")
     args = ap.parse_args(argv)
 
     ros_args = ["-p", f"preset:={args.preset}", "-p", f"splat_backend:={args.splat_backend}",
@@ -122,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         stage_ms: dict[str, dict[str, float]] = {}   # stage -> inference count -> ms (diagnostics)
         with_history: set[tuple[int, int]] = set()   # (pass, stamp) of keyframes with 2 s of history in their pass
         forecast: set[tuple[int, int]] = set()       # ... of those whose every cloud arrived
+        samples: list[tuple[float, str, float]] = []   # (s since start, kind, ms) for --samples
         query_parts: dict[str, dict[str, float]] = {}  # wait / compute / reply -> call -> ms (diagnostics)
         sent_pass: dict[int, int] = {}               # stamp -> the pass of the loop it was last sent in
         history_frames = int(round(2.0 * 2)) + 1     # 2 s of history at the model's 2 Hz keyframes, this one included
@@ -149,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                 if len(got) == len(horizons):
                     if obs in sent and obs not in seen:
                         e2e.append(max(got.values()) - sent[obs])
+                        samples.append((round(sent[obs] - start, 3), "e2e", round(e2e[-1] * 1e3, 1)))
                         seen.add(obs)
                         forecast.add((sent_pass[obs], obs))
                     del arrivals[obs]
@@ -172,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
                                   QueryOccupancy.Request(time_from_observation=rng.uniform(0.05, 3.0)), timeout=30.0)
                 if resp.success:
                     service.append(time.monotonic() - t0)
+                    samples.append((round(t0 - start, 3), "query", round(service[-1] * 1e3, 1)))
             r = node.rss_kib()
             if r is not None and time.monotonic() - start > min(30.0, args.duration / 4):
                 rss.append((time.monotonic() - start, r))
@@ -195,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
         growth = (100.0 * (statistics.median(last) - statistics.median(first)) / statistics.median(first)
                   if len(rss) >= 2 else float("nan"))
         probe_end_ms = machine_probe_ms()  # after the replay (the node is idle now)
+        if args.samples is not None:
+            args.samples.write_text("".join(json.dumps({"t_s": t, "kind": kind, "ms": ms}) + "\n"
+                                            for t, kind, ms in samples), encoding="utf-8")
         report({"final": True, "preset": args.preset, "duration_s": args.duration,
                 "machine_probe_ms": probe_ms, "machine_probe_ms_end": probe_end_ms, "keyframes_sent": k,
                 "forecasts_measured": len(e2e),

@@ -33,7 +33,7 @@ from types import ModuleType
 from typing import Iterator
 
 __all__ = ["load", "cpu_splat_extension", "build_directory", "library_path", "compile_cpu_splat",
-           "NO_COMPILE_ENV"]
+           "NO_COMPILE_ENV", "MARCH_ENV"]
 
 NO_COMPILE_ENV = "GEM_SPLAT_NO_COMPILE"
 """Environment variable: "1" makes :func:`cpu_splat_extension` load the prebuilt kernel only, never compile."""
@@ -57,14 +57,25 @@ def _cpu_signature() -> str:
     return platform.machine() + "".join(lines)
 
 
-# -march=native: the kernel's lanes vectorise for this CPU; -mprefer-vector-width=512: use the full AVX-512
-# width where the CPU has it (GCC otherwise prefers 256-bit vectors on these cores); ignored elsewhere.
-_FLAGS = ("-O3", "-fopenmp", "-ffp-contract=fast") + (
-    ("-march=native", "-mprefer-vector-width=512") if platform.machine() in ("x86_64", "AMD64") else ())
+MARCH_ENV = "GEM_SPLAT_MARCH"
+"""Environment variable: the ``-march`` the kernel is built for (default ``native``: this CPU). E.g.
+``x86-64-v3`` (AVX2 + FMA, what an AVX2-only CPU runs) to build and time that code path on an AVX-512 machine;
+the library's name carries it, so builds for different targets sit side by side."""
+
+
+def _flags() -> tuple[str, ...]:
+    """-march=native: the kernel's lanes vectorise for this CPU (AVX2 or AVX-512: the host's own instruction set,
+    chosen when it is built on the machine that runs it); -mprefer-vector-width=512: use the full AVX-512 width
+    where the target has it (GCC otherwise prefers 256-bit vectors on these cores; ignored without AVX-512)."""
+    if platform.machine() not in ("x86_64", "AMD64"):
+        return ("-O3", "-fopenmp", "-ffp-contract=fast")
+    march = os.environ.get(MARCH_ENV, "") or "native"
+    return ("-O3", "-fopenmp", "-ffp-contract=fast", f"-march={march}", "-mprefer-vector-width=512")
 
 
 def _extension_name() -> str:
-    digest = hashlib.sha1(_SOURCE.read_bytes() + _cpu_signature().encode() + " ".join(_FLAGS).encode()).hexdigest()[:10]
+    key = _SOURCE.read_bytes() + _cpu_signature().encode() + " ".join(_flags()).encode()
+    digest = hashlib.sha1(key).hexdigest()[:10]
     return f"gem_splat_cpu_{digest}"
 
 
@@ -139,7 +150,7 @@ def compile_cpu_splat(verbose: bool = False) -> ModuleType:
                 return _import_library(library)
             except (ImportError, OSError):
                 library.unlink()  # ninja would consider it up to date
-        flags = list(_FLAGS)
+        flags = list(_flags())
         return torch_load(name=_extension_name(), sources=[str(_SOURCE)], extra_cflags=flags,
                           extra_ldflags=["-fopenmp"], build_directory=str(directory), verbose=verbose)
 
