@@ -21,3 +21,15 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     import torch
 
     torch.set_num_threads(_threads)
+
+
+# The longest modules first (each runs whole on one worker, --dist loadscope): the parallel run then ends when
+# the short ones do, not with one long module started last (measured on 2 cores: each of these takes 25-60 s).
+_LONG_MODULES = ("test_ros_frames", "test_shipped_model", "test_stream_identity", "test_train", "test_faults_node",
+                 "test_ros_faults", "test_faults_bags", "test_ros_diagnostics", "test_faults_odometry",
+                 "test_bags_replay", "test_node_params", "test_bags_infer")
+
+
+def pytest_collection_modifyitems(config, items):  # noqa: ARG001 (pytest hook signature)
+    rank = {name: i for i, name in enumerate(_LONG_MODULES)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable: the rest keeps its order
