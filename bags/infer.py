@@ -6,7 +6,11 @@ camera and odometry messages (header stamps, in the bag's order) through the liv
 keyframes every ``frame_dt``, the odometry gate, time-jump and relocalisation resets), and runs GEM through
 the node's engine (:class:`gem_core.streaming.StreamingEngine`: the same image decoder, feature cache and
 model input), so the same frames give the same forecasts as ``gem_node``
-(tests/test_stream_identity.py). On every keyframe once the history is full it writes, stamped at the
+(tests/test_stream_identity.py). A LiDAR-initialised model (``--preset SMALL_LIDAR``, ``PAPER_LIDAR``) also
+reads ``/lidar_top/points`` and starts each forecast's anchors at the cloud nearest its newest keyframe, by the
+node's rule (:mod:`gem_core.ingest.lidar`: the cloud moved into base_link by /tf_static and into the ego frame
+at the keyframe by the odometry, within gem_node's default ``lidar_tolerance``). On every keyframe once the
+history is full it writes, stamped at the
 observation (the newest camera stamp of the frame), frame base_link:
   * ``/gem/occupancy/tXXXXms`` per horizon: PointCloud2 x, y, z, label, probability (occupied voxels at
     observation + t, in base_link *at the observation*, as gem_node's clouds);
@@ -28,7 +32,7 @@ import contextlib
 import sys
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,13 +54,14 @@ from gem_core.geometry import pose_matrix_wxyz
 from gem_core.sensors import CAMERA_CHANNELS
 from gem_core.ingest.errors import InputRejected, RejectReason
 from gem_core.ingest.feed import FeedConfig, KeyframeFeed
+from gem_core.ingest.lidar import cloud_in_base
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_core.ingest.sync import NS
 from gem_core.ingest.tf_tree import StaticTransforms
 from gem_core.metrics import OccupancyMetrics, PlanningMetrics
 from gem_core.ort_encoder import ENCODER_RUNTIMES
 from gem_core.streaming import SourceCamera, StreamingEngine
-from gem_ros.topics import (BASE_FRAME, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic,
+from gem_ros.topics import (BASE_FRAME, LIDAR_TOPIC, OCC3D_GT_TOPIC, ODOM_TOPIC, TF_STATIC_TOPIC, camera_info_topic,
                             compressed_image_topic, frame_id, optical_frame_id, raw_image_topic)
 
 EVAL_STEPS = len(FORECAST_HORIZONS)  # future keyframes 0.5 ... 3 s, the forecasting protocol
@@ -81,6 +86,7 @@ class BagContext:
     gt: dict[int, tuple[np.ndarray, np.ndarray]]  # stamp ns -> (semantics [X, Y, Z] uint8, mask bool)
     odom_rejected: int = 0                   # implausible odometry samples dropped (plausible_odometry)
     relocalisations: tuple[int, ...] = ()    # stamps ns where a persisting jump was taken as a relocalisation
+    static_tf: StaticTransforms = field(default_factory=StaticTransforms)  # /tf_static (the LiDAR's frame)
 
     def pose_at(self, ns: int) -> np.ndarray:
         """[4, 4] base_link -> odom of the odometry sample nearest to ``ns``."""
@@ -178,7 +184,7 @@ def read_context(reader: AnyReader, bag: Path | None = None) -> BagContext:
     stamps_sorted, poses_sorted = np.asarray(stamps, np.int64)[order], np.stack(poses)[order]
     keep, relocalisations = plausible_odometry(stamps_sorted, poses_sorted)  # the poses gem_node would use
     return BagContext({c: cam_to_ego[frame_id(c)] for c in CAMERA_CHANNELS}, intrinsics, stamps_sorted[keep],
-                      poses_sorted[keep], gt, int((~keep).sum()), relocalisations)
+                      poses_sorted[keep], gt, int((~keep).sum()), relocalisations, static)
 
 
 def image_topics(reader: AnyReader) -> dict[str, str]:
@@ -314,7 +320,12 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
         cameras = [ctx.intrinsics[ch] for ch in CAMERA_CHANNELS]
         cam_to_ego = np.stack([ctx.cam_to_ego[ch] for ch in CAMERA_CHANNELS])
         feed = KeyframeFeed(feed_config(cfg))
-        conns = [c for c in reader.connections if c.topic in cams or c.topic == ODOM_TOPIC]
+        lidar_topics = {LIDAR_TOPIC} if engine.uses_lidar else set()
+        conns = [c for c in reader.connections if c.topic in cams or c.topic in {ODOM_TOPIC, *lidar_topics}]
+        if engine.uses_lidar and not any(c.topic == LIDAR_TOPIC for c in conns):
+            print(f"gem-bag-infer: {bag.name}: the model is LiDAR-initialised but the bag has no {LIDAR_TOPIC}: "
+                  f"every forecast starts from the learned anchors", file=sys.stderr)
+        lidar_forecasts = 0
         eval_times = [cfg.frame_dt * k for k in range(1, EVAL_STEPS + 1)]
         with AtomicBagWriter(out_dir, f"{bag.name}_gem", "mcap", overwrite) as writer:
             writer.set_custom_data("gem.source_bag", str(bag))
@@ -322,6 +333,15 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
             for conn, _, raw in tqdm(bag_messages(reader, conns, bag), total=total, unit="msg",
                                       disable=not opts.progress, desc=bag.name):
                 msg = deserialize(reader, raw, conn.msgtype, bag)
+                if conn.topic == LIDAR_TOPIC:  # as gem_node's GemNode._on_lidar
+                    try:
+                        points = cloud_in_base(m.lidar_xyz(msg).points, msg.header.frame_id, BASE_FRAME,
+                                               ctx.static_tf)
+                    except InputRejected as exc:
+                        feed.reject(exc)
+                        continue
+                    feed.add_lidar(m.stamp_to_ns(msg.header.stamp), points)
+                    continue
                 if conn.topic == ODOM_TOPIC:
                     try:
                         posed = feed.add_odometry(*odometry_sample(msg))
@@ -341,7 +361,9 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                     frames = feed.next_history() if feed.keep(frame) else None
                     if frames is None:
                         continue
-                    forecast = engine.forecast(frames, cam_to_ego)
+                    cloud = feed.lidar_for(frames[-1]) if engine.uses_lidar else None
+                    forecast = engine.forecast(frames, cam_to_ego, None if cloud is None else cloud.points)
+                    lidar_forecasts += forecast.lidar_anchors > 0
                     now = forecast.observation_ns
                     voxels = engine.occupancy(forecast, opts.horizons, opts.min_probability)
                     for horizon, vox in zip(opts.horizons, voxels):
@@ -371,6 +393,9 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                         break
                 if opts.max_inferences and count >= opts.max_inferences:
                     break
+    if engine.uses_lidar:
+        print(f"gem-bag-infer: {bag.name}: {lidar_forecasts} of {count} forecasts started anchors at {LIDAR_TOPIC} "
+              f"points (the others: the learned anchors)", file=sys.stderr)
     if feed.rejected:
         counts = ", ".join(f"{r.value} {n}" for r, n in sorted(feed.rejected.items(), key=lambda x: x[0].value))
         print(f"gem-bag-infer: {bag.name}: rejected input: {counts}"

@@ -18,6 +18,7 @@ from bags.typestore import bag_typestore
 from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, raw_network_image
 from gem_core.geometry import pose_matrix_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.lidar import CloudField, CloudPoints, xyz_points
 from gem_core.ingest.sync import NS
 
 # sensor_msgs/PointField datatypes <-> numpy dtypes (little endian).
@@ -321,6 +322,18 @@ def lidar_points(xyzir: np.ndarray) -> np.ndarray:
     return out
 
 
+def lidar_xyz(msg: Any) -> CloudPoints:
+    """The finite x, y, z of a LiDAR sensor_msgs/PointCloud2 as gem_node reads them
+    (:func:`gem_core.ingest.lidar.xyz_points`): ([P, 3] float32 metres in the cloud's frame, non-finite dropped).
+
+    Raises:
+        InputRejected: BAD_POINT_CLOUD (no float x, y, z field, a field outside point_step, too few bytes).
+    """
+    fields = [CloudField(f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields]
+    return xyz_points(np.asarray(msg.data, dtype=np.uint8), fields, int(msg.height), int(msg.width),
+                      int(msg.point_step), int(msg.row_step), bool(msg.is_bigendian))
+
+
 def occupancy_points(centres: np.ndarray, labels: np.ndarray, **extra: np.ndarray) -> np.ndarray:
     """Occupied voxels as a structured array: x, y, z float32 + label uint8 + one extra field.
 
@@ -398,6 +411,6 @@ __all__ = [
     "serialize", "deserialize", "stamp", "stamp_to_ns", "header", "clock", "compressed_image", "image_bgr8",
     "image_to_bgr", "network_image", "camera_info", "camera_info_matrix", "quaternion_wxyz", "transform_stamped", "tf_message",
     "transform_to_matrix", "odometry", "odometry_pose", "path", "path_positions", "pointcloud2",
-    "parse_pointcloud2", "LIDAR_POINT_DTYPE", "OCC3D_GT_DTYPE", "OCCUPANCY_DTYPE", "lidar_points",
+    "parse_pointcloud2", "LIDAR_POINT_DTYPE", "OCC3D_GT_DTYPE", "OCCUPANCY_DTYPE", "lidar_points", "lidar_xyz",
     "occupancy_points", "gaussian_world", "parse_gaussian_world", "GAUSSIAN_ARRAY_WIDTHS",
 ]

@@ -212,7 +212,6 @@ class GEM(nn.Module):
             lidar_points = list(lidar_points)
         if len(lidar_points) != batch_size:
             raise ValueError(f"lidar_points has {len(lidar_points)} clouds for a batch of {batch_size}")
-        q = self.cfg.num_gaussians
         rows = []
         for b, cloud in enumerate(lidar_points):
             if cloud is None:
@@ -220,18 +219,32 @@ class GEM(nn.Module):
                 continue
             if cloud.dim() != 2 or cloud.shape[1] != 3:
                 raise ValueError(f"lidar_points[{b}] must be [P, 3], got {tuple(cloud.shape)}")
-            cloud = cloud.to(u.dtype)
-            lo, hi = self.anchor_low[:3], self.anchor_high[:3]
-            inside = cloud[((cloud > lo) & (cloud < hi)).all(-1)]
-            count = min(inside.shape[0], q)
+            points = self.lidar_anchor_positions(cloud.to(u.dtype))
+            count = points.shape[0]
             if count == 0:
                 rows.append(u[b])
                 continue
-            idx = torch.arange(count, device=cloud.device) * inside.shape[0] // count
-            anchors = torch.cat([inside[idx], torch.zeros(count, 1, device=cloud.device, dtype=u.dtype)], -1)
+            anchors = torch.cat([points, torch.zeros(count, 1, device=cloud.device, dtype=u.dtype)], -1)
             lidar_u = logits_from_anchors(anchors, self.anchor_low, self.anchor_high)
             rows.append(torch.cat([lidar_u, u[b, count:]], dim=0))
         return torch.stack(rows)
+
+    def lidar_anchor_positions(self, cloud: Tensor) -> Tensor:
+        """The LiDAR points a cloud's anchors start at: its points strictly inside the grid, subsampled evenly
+        (deterministic) to at most Q.
+
+        Args:
+            cloud: [P, 3] metres, current ego frame.
+
+        Returns:
+            [min(P_inside, Q), 3] metres (the first anchors of :meth:`initial_anchors`, in order).
+        """
+        lo, hi = self.anchor_low[:3], self.anchor_high[:3]
+        inside = cloud[((cloud > lo) & (cloud < hi)).all(-1)]
+        count = min(inside.shape[0], self.cfg.num_gaussians)
+        if count == 0:
+            return inside[:0]
+        return inside[torch.arange(count, device=cloud.device) * inside.shape[0] // count]
 
     # ------------------------------------------------------------------------------------------------
     def _sampling_velocity(self, world: GaussianWorld | FullGaussianWorld) -> Tensor:

@@ -6,7 +6,10 @@ live and offline. Per frame it decodes the camera images once (:func:`gem_core.d
 dataset reader's) and encodes them once (the features stay in ``frame.cache``, a
 :class:`gem_core.ingest.sync.FrameCache`); per forecast it builds GEM's input from the T frames as training
 does (:func:`gem_core.data.dataset.ego_state_from_history` for the ego state) and runs the refiner + heads
-on the cached features, eager or as TorchScript graphs (:class:`gem_core.runtime.TracedStreamer`).
+on the cached features, eager or as TorchScript graphs (:class:`gem_core.runtime.TracedStreamer`). A
+LiDAR-initialised model (``ModelConfig.anchor_init == "lidar"``) takes one cloud per forecast ([P, 3] metres,
+ego frame at the observation; :mod:`gem_core.ingest.lidar` says which) into ``GEMInput.lidar_points`` and
+runs eager: the traced refine graph has no cloud input.
 
 Frames and times (DESIGN.md "Conventions"): the forecast's t = 0 is the newest frame's stamp (the
 observation); the world and the plan are in the ego frame at the observation. :meth:`StreamingEngine.occupancy`
@@ -95,6 +98,8 @@ class Forecast:
         horizon: s, the largest valid query time.
         observation_pose: [4, 4] float64 base -> odom pose at the observation (odometry), or None.
         frame_stamps_ns: the stamps of the T frames it was inferred from, oldest first.
+        lidar_points: points of the LiDAR cloud handed to the model (0: none, the learned anchors).
+        lidar_anchors: anchors started at LiDAR points (the cloud's in-grid points, at most Q; 0: none).
     """
 
     world: GaussianWorld | FullGaussianWorld
@@ -103,6 +108,8 @@ class Forecast:
     horizon: float
     observation_pose: np.ndarray | None = None
     frame_stamps_ns: tuple[int, ...] = ()
+    lidar_points: int = 0
+    lidar_anchors: int = 0
 
 
 def plan_poses(waypoints: torch.Tensor, frame_dt: float) -> np.ndarray:
@@ -139,7 +146,8 @@ class StreamingEngine:
         grid: the grid of :meth:`occupancy` (default: the model's).
         splat_backend: gem_core splat backend ("auto", "cpp", "torch").
         runtime: "eager", or "torchscript" (traced at construction and checked against eager; if tracing
-            or the check fails, eager is used and ``runtime_note`` says why).
+            or the check fails, or the model is LiDAR-initialised (its cloud is no input of the traced graph),
+            eager is used and ``runtime_note`` says why).
         encoder_runtime: "torch" (the model's encoder, run as ``runtime`` says), "onnxruntime"
             (:class:`gem_core.ort_encoder.OnnxEncoder`, float32 CPU, checked against PyTorch at construction)
             or "auto" (:func:`gem_core.ort_encoder.choose_encoder_runtime`: ONNX Runtime on CPUs without AMX).
@@ -164,7 +172,10 @@ class StreamingEngine:
         self.randomly_initialised = False
         self.traced: TracedStreamer | None = None
         self.runtime, self.runtime_note = "eager", ""
-        if runtime == "torchscript":
+        if runtime == "torchscript" and self.uses_lidar:
+            self.runtime_note = ("TorchScript not used: the model is LiDAR-initialised (anchor_init 'lidar') and "
+                                 "the traced refine graph takes no LiDAR cloud; running eager")
+        elif runtime == "torchscript":
             try:
                 self.traced = TracedStreamer(self.model)
                 self.runtime = "torchscript"
@@ -179,6 +190,11 @@ class StreamingEngine:
             except (RuntimeError, ValueError, ImportError) as exc:  # export / session errors, or ONNX != torch
                 self.encoder_runtime = "torch"
                 self.encoder_note = f"ONNX Runtime encoder unavailable ({type(exc).__name__}: {exc}); running torch"
+
+    @property
+    def uses_lidar(self) -> bool:
+        """Whether the model starts its anchors at a LiDAR cloud (``anchor_init == "lidar"``)."""
+        return self.cfg.anchor_init == "lidar"
 
     @classmethod
     def load(cls, cfg: ModelConfig, checkpoint: str, device: str, encoder_precision: str = "float32",
@@ -257,18 +273,26 @@ class StreamingEngine:
                 f.cache.features = (self.onnx_encoder or self.traced or self.model).encode(images)
 
     # --- per forecast ----------------------------------------------------------------------------------
-    def model_input(self, frames: Sequence[SyncedFrame], cam_to_ego: np.ndarray) -> GEMInput:
+    def model_input(self, frames: Sequence[SyncedFrame], cam_to_ego: np.ndarray,
+                    lidar_points: np.ndarray | None = None) -> GEMInput:
         """GEM's input (B = 1, images left out: the features are cached) from T decoded frames with poses, as
         training builds it (gem_core.data.dataset).
 
         Args:
             frames: T frames, the newest last; ``frame.pose`` = [4, 4] float64 base -> odom.
             cam_to_ego: [N, 4, 4] camera (optical) -> base transforms, the same for every frame.
+            lidar_points: [P, 3] metres, ego frame at the observation (the newest frame): the cloud a
+                LiDAR-initialised model starts its anchors at; None = its learned anchors.
 
         Returns:
             GEMInput with intrinsics [1, T, N, 3, 3], cam_to_ego [1, T, N, 4, 4], ego_to_current [1, T, 4, 4]
             (frame -> newest ego), frame_times [1, T] s (<= 0), ego_history [1, T, 3] (x, y, yaw in the newest
-            ego frame), ego_state [1, 5] (vx, vy, ax, ay, yaw rate); float32 on the engine's device.
+            ego frame), ego_state [1, 5] (vx, vy, ax, ay, yaw rate), lidar_points None or one [P, 3] cloud;
+            float32 on the engine's device.
+
+        Raises:
+            ValueError: frames not decoded or posed, cam_to_ego of the wrong shape, or a cloud that is not
+                [P, 3] finite metres or is given to a camera-only model (which would ignore it).
         """
         t_count, n = len(frames), len(frames[0].messages)
         if any(f.pose is None for f in frames) or any(not f.cache.decoded for f in frames):
@@ -284,23 +308,36 @@ class StreamingEngine:
         ego_state = ego_state_from_history(history, times)                                             # [5]
         h, w = self.cfg.image_size
         f32 = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32, device=self.device)[None]  # noqa: E731
+        clouds = None
+        if lidar_points is not None:
+            if not self.uses_lidar:
+                raise ValueError(f"a LiDAR cloud was given to a camera-only model (anchor_init "
+                                 f"{self.cfg.anchor_init!r}), which would ignore it")
+            pts = np.asarray(lidar_points, dtype=np.float32)
+            if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
+                raise ValueError(f"lidar_points must be [P, 3] finite metres, got shape {list(pts.shape)}")
+            clouds = [f32(pts)[0]]
         return GEMInput(
             images=torch.zeros(1, 1, 1, 1, 1, 1, device=self.device).expand(1, t_count, n, 3, h, w),
             intrinsics=f32(np.stack([f.cache.intrinsics for f in frames])),
             cam_to_ego=f32(np.broadcast_to(cam_to_ego, (t_count, n, 4, 4))),
             ego_to_current=f32(ego_to_current.numpy()), frame_times=f32(times), ego_state=f32(ego_state),
-            ego_history=f32(history))
+            ego_history=f32(history), lidar_points=clouds)
 
     @torch.inference_mode()
-    def forecast(self, frames: Sequence[SyncedFrame], cam_to_ego: np.ndarray) -> Forecast:
+    def forecast(self, frames: Sequence[SyncedFrame], cam_to_ego: np.ndarray,
+                 lidar_points: np.ndarray | None = None) -> Forecast:
         """Run GEM on T decoded frames with poses (oldest first); encodes only the uncached frames.
 
-        Args: as for :meth:`model_input`.
+        Args: as for :meth:`model_input` (``lidar_points``: the LiDAR-initialised model's cloud, [P, 3] metres,
+            ego frame at the observation; ``Forecast.lidar_points`` / ``lidar_anchors`` say what it gave).
         """
         self.encode(frames)
-        inp = self.model_input(frames, cam_to_ego)
+        inp = self.model_input(frames, cam_to_ego, lidar_points)
         features = [f.cache.features for f in frames]
-        if self.traced is not None:
+        cloud = None if inp.lidar_points is None else inp.lidar_points[0]
+        anchors = 0 if cloud is None else int(self.model.lidar_anchor_positions(cloud).shape[0])
+        if self.traced is not None:  # never for a LiDAR model (see the constructor)
             world, waypoints = self.traced.forward(inp, features)
         else:
             out = self.model(inp, features=features)
@@ -309,7 +346,8 @@ class StreamingEngine:
         return Forecast(world=world, waypoints=waypoints, observation_ns=now.stamp_ns,
                         horizon=min(self.cfg.horizon, self.cfg.num_waypoints * self.cfg.frame_dt),
                         observation_pose=np.asarray(now.pose, dtype=np.float64),
-                        frame_stamps_ns=tuple(f.stamp_ns for f in frames))
+                        frame_stamps_ns=tuple(f.stamp_ns for f in frames),
+                        lidar_points=0 if cloud is None else int(cloud.shape[0]), lidar_anchors=anchors)
 
     # --- outputs ---------------------------------------------------------------------------------------
     def slices_in_observation_frame(self, forecast: Forecast) -> bool:

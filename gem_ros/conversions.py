@@ -1,7 +1,7 @@
 """Messages <-> numpy arrays / tensors at the ROS boundary.
 
 Inputs: CompressedImage / Image -> resized RGB uint8 (gem_core.data.images: the one decoder), CameraInfo -> K, Odometry -> pose,
-TransformStamped / parameter lists -> camera extrinsics. Outputs: occupancy PointCloud2 (x, y, z float32,
+TransformStamped / parameter lists -> camera extrinsics, a LiDAR PointCloud2 -> x, y, z (gem_core.ingest.lidar). Outputs: occupancy PointCloud2 (x, y, z float32,
 label uint8, probability float32), nav_msgs/Path, gem_msgs/GaussianWorld, visualization_msgs/MarkerArray.
 
 Quaternions are (x, y, z, w) in messages and (w, x, y, z) inside gem_core; the conversion happens here.
@@ -28,6 +28,7 @@ from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, 
 from gem_core.gaussians import GaussianWorld
 from gem_core.geometry import pose_matrix_xyzw, quat_wxyz_from_yaw, xyzw_from_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason  # re-exported: defined ROS-free in gem_core.ingest.errors
+from gem_core.ingest.lidar import CloudField, CloudPoints, xyz_points
 from gem_core.ingest.sync import NS
 
 # --- time ------------------------------------------------------------------------------------------
@@ -95,6 +96,23 @@ def camera_info_to_k(msg: CameraInfo) -> tuple[np.ndarray, tuple[int, int]]:
         raise InputRejected(RejectReason.BAD_CAMERA_INFO,
                             f"CameraInfo {msg.width}x{msg.height} with K {k.ravel().tolist()} is unusable")
     return k, (int(msg.height), int(msg.width))
+
+
+# --- LiDAR -----------------------------------------------------------------------------------------
+
+def lidar_cloud_points(msg: PointCloud2) -> CloudPoints:
+    """The finite x, y, z of a LiDAR PointCloud2 (:func:`gem_core.ingest.lidar.xyz_points` on its fields).
+
+    Returns:
+        (points [P, 3] float32 metres in ``msg.header.frame_id``, the number of non-finite points dropped).
+
+    Raises:
+        InputRejected: BAD_POINT_CLOUD (no float x, y, z field, a field outside point_step, too few bytes).
+    """
+    fields = [CloudField(f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields]
+    data = np.frombuffer(msg.data, dtype=np.uint8) if isinstance(msg.data, array.array) else bytes(msg.data)
+    return xyz_points(data, fields, int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step),
+                      bool(msg.is_bigendian))
 
 
 # --- poses -----------------------------------------------------------------------------------------
@@ -278,7 +296,7 @@ def gaussian_markers(header: Header, world: GaussianWorld, max_markers: int, min
 
 __all__ = [
     "RejectReason", "InputRejected", "stamp_to_ns", "ns_to_stamp", "decode_compressed_image", "decode_raw_image",
-    "camera_info_to_k", "odometry_to_pose", "transform_to_matrix",
+    "camera_info_to_k", "lidar_cloud_points", "odometry_to_pose", "transform_to_matrix",
     "extrinsics_from_list", "OCCUPANCY_FIELDS", "occupancy_cloud", "read_occupancy_cloud", "pose_stamped",
     "plan_path", "gaussian_world_msg", "gaussian_markers",
 ]

@@ -1,8 +1,10 @@
-"""``gem_node``: six cameras + odometry in; future occupancy, the planned path and a query service out.
+"""``gem_node``: six cameras + odometry (+ a LiDAR for a LiDAR-initialised model) in; future occupancy, the planned
+path and a query service out.
 
 Data path: camera messages -> :class:`~gem_core.ingest.feed.KeyframeFeed` (the ingestion policy shared with
 gem-bag-infer: 6-camera sync, nearest odometry pose, keyframes, 2 s history, time-jump resets) -> on each
-keyframe (or at a fixed rate) the compute thread (:mod:`gem_ros.worker`) runs the
+keyframe (or at a fixed rate; with ``lidar_topic`` and a LiDAR-initialised model, the cloud nearest the keyframe,
+:mod:`gem_core.ingest.lidar`) the compute thread (:mod:`gem_ros.worker`) runs the
 :class:`~gem_core.streaming.StreamingEngine` (decode + encode only the frames not yet cached, then GEM's
 forward) -> the forecast is kept -> per horizon ``slice_at`` + ``splat_sparse`` -> PointCloud2; plan ->
 Path; world -> gem_msgs/GaussianWorld + MarkerArray. ``~/query_occupancy`` slices the kept world at any t in
@@ -44,6 +46,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from gem_core.ingest.feed import FeedConfig, KeyframeFeed
+from gem_core.ingest.lidar import cloud_in_base
 from gem_core.ingest.odometry import OdometryLimits
 from gem_core.ingest.sync import NS, SyncedFrame
 from gem_core.ingest.tf_tree import StaticTransforms
@@ -53,14 +56,16 @@ from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
 from gem_ros.diagnostics import DiagnosticLimits, NodeDiagnostics, PipelineSnapshot, Status
 from gem_ros.param_declarations import declare_node_params
-from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, is_shipped_config, model_config,
-                            output_grid)
+from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, is_shipped_config, lidar_notes,
+                            model_config, output_grid, uses_lidar)
 from gem_ros.topics import horizon_topic_suffix
 from gem_ros.worker import ComputeWorker, EncodeAhead, InferenceWork, WorkItem
 
 _HAVE_TF2_MSGS = importlib.util.find_spec("tf2_msgs") is not None
 
 __all__ = ["GemNode", "Forecast", "main"]
+
+_LIDAR_REJECTS = (RejectReason.BAD_POINT_CLOUD, RejectReason.NO_TRANSFORM)
 
 
 def _model_card(checkpoint: str) -> str:
@@ -116,6 +121,14 @@ class GemNode(Node):
                          "running a RANDOMLY INITIALISED GEM. Its occupancy and plan are meaningless;",
                          "pass checkpoint:=<file from gem-train>.", "!" * 72):
                 log.warning(line)
+        for note in lidar_notes(self.p):
+            log.warning(note)
+        self.use_lidar = uses_lidar(self.p)  # lidar_topic set and the model LiDAR-initialised
+        self.lidar_clouds_received = 0
+        self.lidar_points_non_finite = 0          # points dropped from accepted clouds (NaN / inf)
+        self.lidar_points_last = 0                # points of the cloud the last forecast got (0: learned anchors)
+        self.lidar_anchors_last = 0               # anchors the last forecast started at LiDAR points
+        self.lidar_offset_last: float | None = None  # s, that cloud's stamp - the keyframe's
         self.static_tf = StaticTransforms()
         self._warned_extrinsics = False
         self.cam_to_ego = conv.extrinsics_from_list(self.p.camera_extrinsics, n)
@@ -128,7 +141,7 @@ class GemNode(Node):
             keyframe_period=1.0 / self.p.keyframe_rate, keyframes_only=self.p.inference_trigger == "keyframe",
             sync_tolerance=self.p.sync_tolerance, history_length=self.p.history_length,
             history_tolerance=self.p.history_tolerance, odom_tolerance=self.p.odom_tolerance,
-            time_jump_threshold=self.p.time_jump_threshold,
+            time_jump_threshold=self.p.time_jump_threshold, lidar_tolerance=self.p.lidar_tolerance,
             odom_limits=OdometryLimits(self.p.odom_max_position, self.p.odom_max_speed, self.p.odom_max_yaw_rate,
                                        self.p.odom_relocalise_after)),
             on_reject=self._log_reject, on_reset=self._on_reset)
@@ -161,6 +174,9 @@ class GemNode(Node):
                                      qos_profile_sensor_data, callback_group=inputs)
         self.create_subscription(Odometry, self.p.odom_topic, self._on_odom, qos_profile_sensor_data,
                                  callback_group=inputs)
+        if self.use_lidar:
+            self.create_subscription(PointCloud2, self.p.lidar_topic, self._on_lidar, qos_profile_sensor_data,
+                                     callback_group=inputs)
         if _HAVE_TF2_MSGS:
             from tf2_msgs.msg import TFMessage
             latched = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -190,7 +206,8 @@ class GemNode(Node):
         log.info(f"gem_node checkpoint: {self.p.checkpoint or '(none: randomly initialised)'}"
                  + (f" (sha256 {self.checkpoint_sha256[:16]})" if self.checkpoint_sha256 else "")
                  + (f", model card {self.model_card}" if self.model_card else ""))
-        log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}), "
+        log.info(f"gem_node ready: preset {self.p.preset} (Q={self.cfg.num_gaussians}, image {self.cfg.image_size}"
+                 + (f", anchors at LiDAR {self.p.lidar_topic}" if self.use_lidar else "") + "), "
                  f"device {self.p.device} (encoder {str(self.engine.encoder_dtype).removeprefix('torch.')} on "
                  f"{self.engine.encoder_runtime} [{self.engine.encoder_note}], network {self.engine.runtime}), "
                  f"trigger {self.p.inference_trigger}, horizons {list(self.p.horizons)} s")
@@ -217,7 +234,8 @@ class GemNode(Node):
     # --- bookkeeping (the feed's callbacks; lock held) -------------------------------------------------
     def _log_reject(self, exc: InputRejected) -> None:
         """Log (throttled) one rejected input the feed has counted."""
-        where = "odometry" if exc.camera is None else self.camera_labels[exc.camera]
+        where = self.camera_labels[exc.camera] if exc.camera is not None else \
+            "lidar" if exc.reason in _LIDAR_REJECTS else "odometry"
         self.get_logger().warning(f"rejected input from {where}: {exc.reason.value}: {exc.detail} (total "
                                   f"{exc.reason.value}: {self.feed.rejected[exc.reason]})", throttle_duration_sec=2.0)
 
@@ -279,6 +297,22 @@ class GemNode(Node):
         for frame in posed:
             self._keep(frame)
 
+    def _on_lidar(self, msg: PointCloud2) -> None:
+        """A LiDAR cloud: x, y, z (non-finite points dropped, counted) moved into base_frame by the static
+        transform of its frame_id, kept in the feed by stamp (a forecast takes the one nearest its keyframe)."""
+        stamp_ns = conv.stamp_to_ns(msg.header.stamp)
+        try:  # outside the lock: a whole cloud's bytes. /tf_static is written in this callback group.
+            points, non_finite = conv.lidar_cloud_points(msg)
+            points = cloud_in_base(points, msg.header.frame_id, self.p.base_frame, self.static_tf)
+        except InputRejected as exc:
+            with self.lock:
+                self.feed.reject(exc)
+            return
+        with self.lock:
+            self.feed.add_lidar(stamp_ns, points)
+            self.lidar_clouds_received += 1
+            self.lidar_points_non_finite += non_finite
+
     def _keep(self, frame: SyncedFrame) -> None:
         """A posed frame into the history (through the feed); trigger inference on keyframes. Input callbacks
         only, lock NOT held: a keyframe's JPEGs are decoded outside the lock (tens of ms that must not hold up
@@ -319,7 +353,8 @@ class GemNode(Node):
                 return None
             return EncodeAhead(newest)
         ready = self.frame_ready_wall.get(frames[-1].stamp_ns, time.monotonic())
-        return InferenceWork(frames, self.cam_to_ego.copy(), list(self.cameras), ready)
+        lidar = self.feed.lidar_for(frames[-1]) if self.use_lidar else None
+        return InferenceWork(frames, self.cam_to_ego.copy(), list(self.cameras), ready, lidar)
 
     def _run_work(self, item: WorkItem) -> None:
         if isinstance(item, EncodeAhead):  # too little history yet: encode the newest keyframe now, not all later
@@ -375,11 +410,14 @@ class GemNode(Node):
                 run_jobs()
         run_jobs()
         t0 = time.monotonic()
-        forecast = engine.forecast(work.frames, work.cam_to_ego)
+        forecast = engine.forecast(work.frames, work.cam_to_ego, None if work.lidar is None else work.lidar.points)
         stages["refine"] = time.monotonic() - t0
         with self.lock:
             self.forecast = forecast
             self.forecast_ready_wall = work.ready_wall
+            self.lidar_points_last, self.lidar_anchors_last = forecast.lidar_points, forecast.lidar_anchors
+            self.lidar_offset_last = None if work.lidar is None else \
+                (work.lidar.stamp_ns - forecast.observation_ns) / NS
         header = Header(frame_id=self.p.base_frame, stamp=conv.ns_to_stamp(forecast.observation_ns))
         cloud_header = Header(frame_id=self.p.output_frame, stamp=header.stamp)
         frame = OccupancyFrame.ODOM if self.p.output_frame != self.p.base_frame else OccupancyFrame.OBSERVATION
@@ -549,6 +587,14 @@ class GemNode(Node):
                 "encoder_runtime": self.engine.encoder_runtime,
                 "encoder_runtime_reason": self.engine.encoder_note,
                 "network_runtime": self.engine.runtime,
+                "network_runtime_reason": self.engine.runtime_note,
+                "lidar_topic": self.p.lidar_topic if self.use_lidar else "",
+                "lidar_clouds_received": str(self.lidar_clouds_received),
+                "lidar_points_non_finite": str(self.lidar_points_non_finite),
+                "lidar_points_last_forecast": str(self.lidar_points_last),
+                "lidar_anchors_last_forecast": str(self.lidar_anchors_last),
+                "lidar_offset_ms_last_forecast": "" if self.lidar_offset_last is None
+                else f"{self.lidar_offset_last * 1e3:+.1f}",
                 "python_switch_interval_s": f"{sys.getswitchinterval():g}",
                 "extrinsics": ",".join(f"{c}:{s}" for c, s in zip(self.camera_labels, self.extrinsics_source)),
                 "odom_relocalisations": str(feed.gate.relocalisations),

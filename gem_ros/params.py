@@ -32,7 +32,7 @@ from gem_core.geometry import quat_wxyz_from_rotation, xyzw_from_wxyz
 from gem_core.ingest.feed import FeedConfig
 from gem_core.ort_encoder import ENCODER_RUNTIMES, choose_encoder_runtime
 from gem_core.ingest.odometry import OdometryLimits
-from gem_ros.topics import (BASE_FRAME, CAMERA_NAMES, ODOM_FRAME, ODOM_TOPIC, camera_info_topic,
+from gem_ros.topics import (BASE_FRAME, CAMERA_NAMES, LIDAR_TOPIC, ODOM_FRAME, ODOM_TOPIC, camera_info_topic,
                             compressed_image_topic, horizon_topic_suffix, optical_frame_id, raw_image_topic)
 
 IMAGE_TRANSPORTS = ("compressed", "raw")
@@ -114,6 +114,18 @@ class NodeParams:
         OdometryLimits.relocalise_after, "s: rejected odometry that stays consistent with itself this long is a "
         "relocalisation: the history is reset and the new poses are used (no forecast mixes poses from both "
         "sides of the jump).")
+    lidar_topic: str = _param(
+        "", "sensor_msgs/PointCloud2 topic of a LiDAR (e.g. " + LIDAR_TOPIC + "; float x, y, z fields, metres), "
+        "used only by a LiDAR-initialised model (a preset with anchor_init 'lidar', e.g. SMALL_LIDAR): each "
+        "forecast starts its anchors at the cloud nearest its newest keyframe (within lidar_tolerance; of the "
+        "clouds received when the forecast starts), moved "
+        "into base_frame by the /tf_static transform of the cloud's frame_id and into the ego frame at the "
+        "keyframe by the odometry. Empty (default) = no LiDAR: the node uses six cameras and odometry only. A "
+        "LiDAR model without it, or without a cloud near the keyframe, starts from its learned anchors; with a "
+        "camera-only model the topic is not subscribed (a start-up warning says so).")
+    lidar_tolerance: float = _param(
+        FeedConfig.lidar_tolerance, "s: a LiDAR cloud's stamp must be at most this far from the newest keyframe's "
+        "stamp to start that forecast's anchors.")
     checkpoint: str = _param(
         "", "GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it "
         "exists and the configuration is preset SMALL without overrides, else a randomly initialised model "
@@ -389,7 +401,7 @@ def validate(values: dict[str, object]) -> NodeParams:
     for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
                 "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period",
                 "odom_max_position", "odom_max_speed", "odom_max_yaw_rate", "odom_relocalise_after",
-                "max_world_age", "max_output_latency", "diagnostics_window"):
+                "max_world_age", "max_output_latency", "diagnostics_window", "lidar_tolerance"):
         x = float(v[key])  # type: ignore[arg-type]
         if not (math.isfinite(x) and x > 0):
             raise ParameterError(f"parameter '{key}' must be a positive finite number, got {v[key]!r}")
@@ -409,6 +421,9 @@ def validate(values: dict[str, object]) -> NodeParams:
     if len(size) != 2 or (size != [0, 0] and min(size) < 32):
         raise ParameterError(f"parameter 'model_image_size' must be [H, W] with H, W >= 32 (or [0, 0] for the "
                              f"preset's), got {size}")
+    lidar = str(v["lidar_topic"])
+    if lidar and lidar in [*v["camera_topics"], *v["camera_info_topics"], v["odom_topic"]]:  # type: ignore[misc]
+        raise ParameterError(f"parameter 'lidar_topic' {lidar!r} is also a camera, camera_info or odometry topic")
     if not v["base_frame"]:
         raise ParameterError("parameter 'base_frame' must not be empty")
     if v["output_frame"] not in (v["base_frame"], v["odom_frame"]):
@@ -435,6 +450,26 @@ def validate(values: dict[str, object]) -> NodeParams:
         raise ParameterError(f"parameter 'sync_tolerance' {params.sync_tolerance} s must be below half the "
                              f"keyframe spacing ({cfg.frame_dt / 2} s)")
     return replace(params, checkpoint=resolve_checkpoint(params))
+
+
+def lidar_notes(params: NodeParams) -> list[str]:
+    """Start-up warnings about the LiDAR input (neither stops the node): a LiDAR-initialised preset without
+    ``lidar_topic`` (its forecasts use the learned anchors), or ``lidar_topic`` with a camera-only model (not
+    subscribed). Empty when the two agree."""
+    cfg = model_config(params)
+    if cfg.anchor_init == "lidar" and not params.lidar_topic:
+        return [f"preset {params.preset} is LiDAR-initialised (anchor_init 'lidar') but parameter 'lidar_topic' is "
+                f"empty: every forecast starts from the learned anchors (set lidar_topic:={LIDAR_TOPIC} to use "
+                f"the LiDAR)"]
+    if cfg.anchor_init != "lidar" and params.lidar_topic:
+        return [f"parameter 'lidar_topic' ({params.lidar_topic}) is unused: preset {params.preset} is camera-only "
+                f"(anchor_init {cfg.anchor_init!r}); not subscribing to it"]
+    return []
+
+
+def uses_lidar(params: NodeParams) -> bool:
+    """Whether the node subscribes to ``lidar_topic``: it is set and the model is LiDAR-initialised."""
+    return bool(params.lidar_topic) and model_config(params).anchor_init == "lidar"
 
 
 SHIPPED_MODEL = "gem_small_synth.pt"
@@ -568,7 +603,8 @@ def defaults_yaml(node_name: str = "gem_node") -> str:
 
 __all__ = ["NodeParams", "ParameterSpec", "ParameterError", "PARAMETERS", "RUNTIME_PARAMETERS", "NODE_DEFAULTS",
            "READ_ONLY_REASON", "ParameterValue", "default_values", "coerce_value", "apply_runtime_changes",
-           "camera_topics_for_transport", "validate", "model_config", "output_grid", "SHIPPED_MODEL",
+           "camera_topics_for_transport", "validate", "model_config", "output_grid", "lidar_notes", "uses_lidar",
+           "SHIPPED_MODEL",
            "shipped_checkpoint", "resolve_checkpoint", "is_shipped_config", "defaults_yaml"]
 
 

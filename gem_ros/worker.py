@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from gem_core.ingest.lidar import LidarCloud
 from gem_core.ingest.sync import SyncedFrame
 from gem_core.streaming import SourceCamera, StreamingEngine
 
@@ -35,12 +36,15 @@ class InferenceWork:
         cam_to_ego: [N, 4, 4] float64 camera (optical) -> base transforms at the time of the trigger.
         cameras: per camera its CameraInfo calibration at the time of the trigger (None: none yet).
         ready_wall: monotonic s at which the newest frame was complete (for the output latency).
+        lidar: the LiDAR cloud nearest the newest frame (points in the ego frame at its stamp) for a
+            LiDAR-initialised model; None = the learned anchors.
     """
 
     frames: list[SyncedFrame]
     cam_to_ego: np.ndarray
     cameras: list[SourceCamera | None]
     ready_wall: float
+    lidar: LidarCloud | None = None
 
 
 @dataclass(frozen=True)

@@ -207,3 +207,50 @@ def test_written_clouds_are_sliced_in_the_observation_frame() -> None:
     np.testing.assert_allclose(centre(observed[1]), [10.0, 2.0, 0.5], atol=0.25)
     np.testing.assert_allclose(centre(scored[0]), [7.5, 2.0, 0.5], atol=0.25)      # ego frame at 0.5 s and 3 s
     np.testing.assert_allclose(centre(scored[1]), [-5.0, 2.0, 0.5], atol=0.25)
+
+
+def test_bag_infer_starts_a_lidar_model_at_the_bags_clouds(bag: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture) -> None:
+    """A LiDAR-initialised model (tiny SMALL_LIDAR) reads /lidar_top/points by gem_node's rule: the cloud
+    nearest the keyframe (within lidar_tolerance), in base_link by /tf_static, starts the anchors; the
+    written world's Gaussians lie on that cloud's in-grid points (a random model keeps its anchors)."""
+    from dataclasses import replace
+
+    import torch
+
+    from bags.infer import InferOptions, read_context, run_inference
+    from gem_core.config import SMALL_LIDAR
+    from gem_core.ingest.tf_tree import StaticTransforms, transform_points
+    from gem_core.streaming import StreamingEngine
+    from gem_ros.topics import LIDAR_TOPIC, TF_STATIC_TOPIC
+
+    torch.set_num_threads(1)
+    cfg = replace(SMALL_LIDAR, num_gaussians=256, image_size=(64, 112))
+    engine = StreamingEngine.load(cfg, "", "cpu", "float32", encoder_runtime="torch")
+    out, count, _ = run_inference(bag, tmp_path, engine, InferOptions((0.5,), max_inferences=1, progress=False,
+                                                                      score=False))
+    assert count == 1
+    assert f"1 of 1 forecasts started anchors at {LIDAR_TOPIC} points" in capsys.readouterr().err
+    with AnyReader([out], default_typestore=bag_typestore()) as reader:
+        (conn,) = [c for c in reader.connections if c.topic == GEM_GAUSSIANS_TOPIC]
+        ((_, ts, raw),) = list(reader.messages([conn]))
+        means = m.parse_gaussian_world(reader.deserialize(raw, conn.msgtype))["means"]
+    static, clouds = StaticTransforms(), []
+    with AnyReader([bag], default_typestore=bag_typestore()) as reader:
+        for conn, _, raw in reader.messages([c for c in reader.connections if c.topic in (LIDAR_TOPIC, TF_STATIC_TOPIC)]):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == TF_STATIC_TOPIC:
+                for tf in msg.transforms:
+                    static.add(tf.header.frame_id, tf.child_frame_id, m.transform_to_matrix(tf))
+            elif abs(m.stamp_to_ns(msg.header.stamp) - ts) <= FeedConfig().lidar_tolerance * NS:
+                clouds.append((m.stamp_to_ns(msg.header.stamp), msg.header.frame_id, m.lidar_xyz(msg).points))
+        ctx = read_context(reader, bag)
+    grid_lo, grid_hi = np.array([-40.0, -40.0, -1.0]), np.array([40.0, 40.0, 5.4])
+    gaps = []
+    for stamp, frame, pts in clouds:  # the candidates near the observation: the one used lies on the Gaussians
+        move = np.linalg.inv(ctx.pose_at(ts)) @ ctx.pose_at(stamp) @ static.lookup("base_link", frame)
+        at_observation = transform_points(move, pts)  # lidar_top -> base_link at the cloud -> at the keyframe
+        inside = at_observation[((at_observation > grid_lo) & (at_observation < grid_hi)).all(1)]
+        gaps.append(np.linalg.norm(inside[:, None] - means[None], axis=-1).min(1).max())
+    # every in-grid point of one cloud has a Gaussian on it; random anchors are metres away
+    assert clouds and min(gaps) < 0.01 and max(gaps) > 1.0, gaps

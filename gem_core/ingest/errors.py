@@ -25,6 +25,8 @@ class RejectReason(enum.Enum):
     UNSYNCHRONISED = "unsynchronised"
     INFERENCE_BUSY = "inference_busy"
     INFERENCE_FAILED = "inference_failed"
+    BAD_POINT_CLOUD = "bad_point_cloud"      # a LiDAR PointCloud2 without float x, y, z, or cut short
+    NO_TRANSFORM = "no_transform"            # a LiDAR cloud whose frame has no static transform to base_frame
 
 
 class InputRejected(ValueError):
@@ -34,7 +36,7 @@ class InputRejected(ValueError):
         reason: the counter.
         detail: what was wrong, a sentence (without the camera: ``camera`` says which one).
         camera: index of the camera the input came from (the node's camera order), or None for inputs that
-            are no one camera's (odometry, a whole frame).
+            are no one camera's (odometry, LiDAR, a whole frame).
     """
 
     def __init__(self, reason: RejectReason, detail: str, camera: int | None = None) -> None:

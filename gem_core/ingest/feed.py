@@ -28,7 +28,12 @@ Rules (the node's; its parameters of the same names, :class:`FeedConfig`):
     after ``max_pending`` younger frames waited); none within ``odom_tolerance`` -> NO_ODOMETRY;
   * keyframes: with ``keyframes_only`` a frame enters the history when it is at least ``keyframe_period -
     sync_tolerance`` after the last kept one; else every posed frame does;
-  * each history (T frames, ``frame_dt`` apart, newest last) is handed out once.
+  * each history (T frames, ``frame_dt`` apart, newest last) is handed out once;
+  * LiDAR (only for a LiDAR-initialised model): the caller adds clouds already in the base frame
+    (:meth:`KeyframeFeed.add_lidar`; :mod:`gem_core.ingest.lidar` reads them); the ``lidar_clouds`` newest by
+    stamp are kept, and :meth:`KeyframeFeed.lidar_for` gives a forecast the one nearest its newest frame's
+    stamp within ``lidar_tolerance``, moved into the ego frame at that stamp by the odometry. A reset forgets
+    them too.
 
 Every rejection is counted in ``rejected`` (and per camera in ``rejected_by_camera``), never raised.
 Plain Python + numpy; no ROS, no torch.
@@ -44,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from gem_core.ingest.errors import InputRejected, RejectReason
+from gem_core.ingest.lidar import LidarBuffer, LidarCloud, cloud_at_observation
 from gem_core.ingest.odometry import OdometryGate, OdometryLimits
 from gem_core.ingest.sync import NS, CameraSynchroniser, FrameHistory, PoseBuffer, SyncedFrame
 
@@ -65,6 +71,9 @@ class FeedConfig:
         time_jump_threshold: s back that counts as a time jump (a looped bag) rather than out of order.
         odom_limits: the odometry gate's plausibility limits.
         max_pending: synchronised frames that may wait for a later odometry sample.
+        lidar_tolerance: s, how near a LiDAR cloud's stamp must be to a forecast's newest frame to start its
+            anchors (LiDAR-initialised models only).
+        lidar_clouds: LiDAR clouds kept (the newest by stamp).
     """
 
     num_cameras: int = 6
@@ -79,6 +88,8 @@ class FeedConfig:
     time_jump_threshold: float = 1.0
     odom_limits: OdometryLimits = field(default_factory=OdometryLimits)
     max_pending: int = 3
+    lidar_tolerance: float = 0.1
+    lidar_clouds: int = 4
 
     def __post_init__(self) -> None:
         if self.keyframe_period <= self.sync_tolerance:
@@ -121,6 +132,7 @@ class KeyframeFeed:
         self.gate = OdometryGate(cfg.odom_limits)
         self.history = FrameHistory(cfg.history_length, cfg.frame_dt, cfg.num_history, cfg.history_tolerance)
         self.pending: list[SyncedFrame] = []  # synchronised frames waiting for odometry
+        self.lidar = LidarBuffer(cfg.lidar_clouds)
         self.rejected: Counter[RejectReason] = Counter()
         self.rejected_by_camera: Counter[tuple[int, RejectReason]] = Counter()
         self.resets = 0
@@ -149,6 +161,7 @@ class KeyframeFeed:
         self.gate.reset()
         self.history.reset()
         self.pending.clear()
+        self.lidar.reset()
         self.last_kept_ns = self.last_inferred_ns = None
         if self._on_reset is not None:
             self._on_reset(why)
@@ -214,6 +227,26 @@ class KeyframeFeed:
             frame.pose = pose
             posed.append(frame)
         return posed
+
+    def add_lidar(self, stamp_ns: int, points: np.ndarray) -> None:
+        """Keep one LiDAR cloud: ``points`` [P, 3] metres in the base frame at ``stamp_ns`` (its header stamp).
+        Its stamp is not checked for time jumps (the cameras and odometry decide resets)."""
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"add_lidar: points must be [P, 3], got {list(pts.shape)}")
+        self.lidar.add(LidarCloud(int(stamp_ns), pts))
+
+    def lidar_for(self, frame: SyncedFrame) -> LidarCloud | None:
+        """The kept cloud nearest ``frame``'s stamp within ``lidar_tolerance``, its points moved into the ego frame
+        at ``frame.stamp_ns`` (the odometry pose nearest the cloud's stamp, within ``odom_tolerance``, against
+        the frame's pose; without one the points are used as they are); None when no cloud is that near."""
+        cloud = self.lidar.nearest(frame.stamp_ns, int(round(self.cfg.lidar_tolerance * NS)))
+        if cloud is None:
+            return None
+        if frame.pose is None:
+            raise ValueError("lidar_for: the frame has no pose yet (hand it a frame the feed has posed)")
+        pose = self.poses.nearest(cloud.stamp_ns, self.cfg.odom_tolerance)
+        return LidarCloud(cloud.stamp_ns, cloud_at_observation(cloud.points, pose, frame.pose))
 
     # --- keyframes and history -------------------------------------------------------------------------
     def wants(self, frame: SyncedFrame) -> bool:

@@ -59,6 +59,18 @@ gem_node:
     # s: rejected odometry that stays consistent with itself this long is a relocalisation: the history is
     # reset and the new poses are used (no forecast mixes poses from both sides of the jump).
     odom_relocalise_after: 1.0
+    # sensor_msgs/PointCloud2 topic of a LiDAR (e.g. /lidar_top/points; float x, y, z fields, metres), used
+    # only by a LiDAR-initialised model (a preset with anchor_init 'lidar', e.g. SMALL_LIDAR): each forecast
+    # starts its anchors at the cloud nearest its newest keyframe (within lidar_tolerance; of the clouds
+    # received when the forecast starts), moved into base_frame by the /tf_static transform of the cloud's
+    # frame_id and into the ego frame at the keyframe by the odometry. Empty (default) = no LiDAR: the node
+    # uses six cameras and odometry only. A LiDAR model without it, or without a cloud near the keyframe,
+    # starts from its learned anchors; with a camera-only model the topic is not subscribed (a start-up
+    # warning says so).
+    lidar_topic: ''
+    # s: a LiDAR cloud's stamp must be at most this far from the newest keyframe's stamp to start that
+    # forecast's anchors.
+    lidar_tolerance: 0.1
     # GEM checkpoint (.pt from gem-train). Empty = the shipped model models/gem_small_synth.pt when it exists
     # and the configuration is preset SMALL without overrides, else a randomly initialised model (outputs are
     # meaningless; a warning is logged).
