@@ -340,9 +340,8 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                     except InputRejected as exc:
                         feed.reject(exc)
                         continue
-                    feed.add_lidar(m.stamp_to_ns(msg.header.stamp), points)
-                    continue
-                if conn.topic == ODOM_TOPIC:
+                    posed = feed.add_lidar(m.stamp_to_ns(msg.header.stamp), points)
+                elif conn.topic == ODOM_TOPIC:
                     try:
                         posed = feed.add_odometry(*odometry_sample(msg))
                     except InputRejected as exc:
@@ -394,8 +393,8 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                 if opts.max_inferences and count >= opts.max_inferences:
                     break
     if engine.uses_lidar:
-        print(f"gem-bag-infer: {bag.name}: {lidar_forecasts} of {count} forecasts started anchors at {LIDAR_TOPIC} "
-              f"points (the others: the learned anchors)", file=sys.stderr)
+        print(f"gem-bag-infer: {bag.name}: {lidar_forecasts} of {count} forecasts started their anchors at "
+              f"{LIDAR_TOPIC} clouds (the others: at the learned anchors)", file=sys.stderr)
     if feed.rejected:
         counts = ", ".join(f"{r.value} {n}" for r, n in sorted(feed.rejected.items(), key=lambda x: x[0].value))
         print(f"gem-bag-infer: {bag.name}: rejected input: {counts}"

@@ -309,9 +309,11 @@ class GemNode(Node):
                 self.feed.reject(exc)
             return
         with self.lock:
-            self.feed.add_lidar(stamp_ns, points)
+            posed = self.feed.add_lidar(stamp_ns, points)  # a keyframe that waited for its cloud
             self.lidar_clouds_received += 1
             self.lidar_points_non_finite += non_finite
+        for frame in posed:
+            self._keep(frame)
 
     def _keep(self, frame: SyncedFrame) -> None:
         """A posed frame into the history (through the feed); trigger inference on keyframes. Input callbacks

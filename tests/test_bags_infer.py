@@ -230,7 +230,7 @@ def test_bag_infer_starts_a_lidar_model_at_the_bags_clouds(bag: Path, tmp_path: 
     out, count, _ = run_inference(bag, tmp_path, engine, InferOptions((0.5,), max_inferences=1, progress=False,
                                                                       score=False))
     assert count == 1
-    assert f"1 of 1 forecasts started anchors at {LIDAR_TOPIC} points" in capsys.readouterr().err
+    assert f"1 of 1 forecasts started their anchors at {LIDAR_TOPIC} clouds" in capsys.readouterr().err
     with AnyReader([out], default_typestore=bag_typestore()) as reader:
         (conn,) = [c for c in reader.connections if c.topic == GEM_GAUSSIANS_TOPIC]
         ((_, ts, raw),) = list(reader.messages([conn]))

@@ -135,6 +135,36 @@ def test_feed_hands_the_nearest_cloud_moved_into_the_keyframe_ego_frame() -> Non
     np.testing.assert_array_equal(cloud_at_observation(np.ones((1, 3)), None, _pose(5.0)), np.ones((1, 3)))
 
 
+def test_a_keyframe_waits_for_its_cloud_while_the_lidar_is_live() -> None:
+    """As for its odometry, a keyframe is posed once a cloud stamped at or after it is in (so that the nearest
+    cloud is known), unless no LiDAR ever sent, the LiDAR is silent for more than frame_dt, or the frame is no
+    keyframe."""
+    feed = KeyframeFeed(FeedConfig())
+    pts = np.zeros((4, 3), np.float32)
+
+    def frame_at(stamp: int) -> list[SyncedFrame]:
+        return [f for cam in range(6) for f in feed.add_image(cam, stamp, None).posed]
+
+    def keep(posed: list[SyncedFrame]) -> list[int]:
+        for f in posed:
+            if feed.wants(f):
+                feed.keep(f)
+        return [f.stamp_ns for f in posed]
+
+    t0 = 100 * NS
+    assert frame_at(t0) == [] and keep(feed.add_odometry(t0, _pose(1000.0))) == [t0]   # no LiDAR yet: no wait
+    assert feed.add_lidar(t0, pts) == []
+    t1 = t0 + NS // 2
+    assert frame_at(t1) == [] and feed.add_odometry(t1, _pose(1005.0)) == []          # waits for its cloud
+    posed = feed.add_lidar(t1 + NS // 100, pts)
+    assert keep(posed) == [t1] and feed.lidar_for(posed[0]).stamp_ns == t1 + NS // 100
+    between = t1 + NS // 12                                                            # no keyframe: no wait
+    assert frame_at(between) == [] and keep(feed.add_odometry(between, _pose(1005.8))) == [between]
+    t2 = t1 + 2 * NS                                                                   # LiDAR silent 2 s
+    assert frame_at(t2) == [] and keep(feed.add_odometry(t2, _pose(1015.0))) == [t2]
+    assert feed.lidar_for(SyncedFrame(t2, (t2,) * 6, (None,) * 6, pose=_pose(1015.0))) is None
+
+
 def test_parameters_warn_and_decide_the_subscription() -> None:
     defaults = default_values()
     plain = validate(defaults)

@@ -55,12 +55,12 @@ pytestmark = pytest.mark.skipif(not (BAG / "metadata.yaml").is_file(),
                                 reason="needs the sample bag (make sample: python -m bags.make_sample)")
 
 
-def offline_forecasts(out: Path) -> dict[int, dict]:
+def offline_forecasts(out: Path, cfg=TINY_CFG) -> dict[int, dict]:
     """gem-bag-infer's forecasts of the sample bag, by observation stamp: clouds per horizon, plan, world."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the node (num_threads:=1): the same reduction order in every kernel
     try:
-        engine = StreamingEngine.load(TINY_CFG, "", "cpu", "float32", grid=TINY_GRID, splat_backend="torch",
+        engine = StreamingEngine.load(cfg, "", "cpu", "float32", grid=TINY_GRID, splat_backend="torch",
                                       encoder_runtime="onnxruntime")
         opts = InferOptions(HORIZONS, MIN_PROBABILITY, progress=False, score=False)
         _, count, _ = run_inference(BAG, out, engine, opts)
@@ -116,13 +116,14 @@ def plan_arrays(poses, stamp_of) -> tuple[np.ndarray, np.ndarray]:
     return np.array(rows), np.array([stamp_of(p) for p in poses], dtype=np.int64)
 
 
-@pytest.fixture(scope="module")
-def both(tmp_path_factory: pytest.TempPathFactory):
+def replay_into_node(out: Path, node_args: tuple[str, ...], cfg=TINY_CFG):
+    """(offline forecasts, live forecasts, the node): the sample bag through gem-bag-infer and replayed into a
+    gem_node started with ``node_args``."""
     domain = private_domain_id()
-    node = NodeProcess(domain, NODE_ARGS)
+    node = NodeProcess(domain, node_args)
     rec = replay = None
     try:
-        offline = offline_forecasts(tmp_path_factory.mktemp("infer"))  # while the node starts
+        offline = offline_forecasts(out, cfg)  # while the node starts
         rec = Recorder(domain)
         deadline = time.monotonic() + 40.0
         while not rec.client.service_is_ready() or not rec.node.count_publishers(rec.plan_topic):
@@ -147,6 +148,11 @@ def both(tmp_path_factory: pytest.TempPathFactory):
         if rec is not None:
             rec.close()
         node.stop()
+
+
+@pytest.fixture(scope="module")
+def both(tmp_path_factory: pytest.TempPathFactory):
+    yield from replay_into_node(tmp_path_factory.mktemp("infer"), NODE_ARGS)
 
 
 def test_live_node_forecasts_the_keyframes_gem_bag_infer_forecasts(both) -> None:
@@ -186,3 +192,26 @@ def test_same_gaussian_world(both) -> None:
     offline, live, _ = both
     for stamp, got in live.items():
         np.testing.assert_array_equal(got["means"], offline[stamp]["means"])
+
+
+def test_a_lidar_model_gets_the_same_clouds_live_and_offline(tmp_path: Path, capfd: pytest.CaptureFixture) -> None:
+    """A LiDAR-initialised model (tiny SMALL_LIDAR; the node with lidar_topic:=/lidar_top/points) takes the same
+    cloud per keyframe live and offline: the same nearest-cloud rule (gem_core.ingest.feed), so the same
+    Gaussian world and plan at every stamp both forecast, and the offline tool used the bag's clouds."""
+    from gem_core.config import SMALL_LIDAR
+
+    cfg = replace(SMALL_LIDAR, num_gaussians=256, image_size=(64, 112))
+    args = (*NODE_ARGS, "-p", "preset:=SMALL_LIDAR", "-p", "lidar_topic:=/lidar_top/points")
+    runs = replay_into_node(tmp_path, args, cfg)
+    offline, live, node = next(runs)
+    try:
+        err = capfd.readouterr().err
+        assert f": {len(offline)} of {len(offline)} forecasts started their anchors at /lidar_top/points" in err, err
+        assert live and set(live) <= set(offline), (sorted(live), sorted(offline), node.output()[-3000:])
+        assert len(live) >= len(offline) // 2, f"only {len(live)} of {len(offline)} keyframes forecast live"
+        for stamp, got in live.items():
+            np.testing.assert_array_equal(got["means"], offline[stamp]["means"])
+            np.testing.assert_array_equal(got["plan"][0], offline[stamp]["plan"][0])
+        assert "Traceback" not in node.output()
+    finally:
+        runs.close()

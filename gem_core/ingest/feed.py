@@ -32,8 +32,11 @@ Rules (the node's; its parameters of the same names, :class:`FeedConfig`):
   * LiDAR (only for a LiDAR-initialised model): the caller adds clouds already in the base frame
     (:meth:`KeyframeFeed.add_lidar`; :mod:`gem_core.ingest.lidar` reads them); the ``lidar_clouds`` newest by
     stamp are kept, and :meth:`KeyframeFeed.lidar_for` gives a forecast the one nearest its newest frame's
-    stamp within ``lidar_tolerance``, moved into the ego frame at that stamp by the odometry. A reset forgets
-    them too.
+    stamp within ``lidar_tolerance``, moved into the ego frame at that stamp by the odometry. So that the
+    nearest cloud is there to choose, a keyframe also waits (as for its odometry, at most ``max_pending``
+    frames) for a cloud stamped at or after it while the LiDAR is live (its newest cloud at most
+    ``frame_dt`` older than the frame); a node that never adds a cloud never waits. A reset forgets the
+    clouds too.
 
 Every rejection is counted in ``rejected`` (and per camera in ``rejected_by_camera``), never raised.
 Plain Python + numpy; no ROS, no torch.
@@ -215,7 +218,7 @@ class KeyframeFeed:
         newest = self.poses.newest_ns
         while self.pending:
             frame = self.pending[0]
-            decided = newest is not None and newest >= frame.stamp_ns
+            decided = newest is not None and newest >= frame.stamp_ns and self._lidar_decided(frame)
             if not decided and len(self.pending) <= self.cfg.max_pending:
                 break
             self.pending.pop(0)
@@ -228,13 +231,23 @@ class KeyframeFeed:
             posed.append(frame)
         return posed
 
-    def add_lidar(self, stamp_ns: int, points: np.ndarray) -> None:
+    def add_lidar(self, stamp_ns: int, points: np.ndarray) -> list[SyncedFrame]:
         """Keep one LiDAR cloud: ``points`` [P, 3] metres in the base frame at ``stamp_ns`` (its header stamp).
-        Its stamp is not checked for time jumps (the cameras and odometry decide resets)."""
+        Its stamp is not checked for time jumps (the cameras and odometry decide resets). Returns the frames
+        that waited for it and now have their pose, oldest first (as :meth:`add_odometry`)."""
         pts = np.asarray(points, dtype=np.float32)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"add_lidar: points must be [P, 3], got {list(pts.shape)}")
         self.lidar.add(LidarCloud(int(stamp_ns), pts))
+        return self._resolve_pending()
+
+    def _lidar_decided(self, frame: SyncedFrame) -> bool:
+        """Whether the cloud nearest ``frame`` is known: no LiDAR (no cloud yet), a cloud stamped at or after
+        it, a LiDAR silent for more than ``frame_dt`` before it, or a frame that is no keyframe."""
+        newest = self.lidar.newest_ns
+        if newest is None or newest >= frame.stamp_ns or frame.stamp_ns - newest > self.cfg.frame_dt * NS:
+            return True
+        return not self.wants(frame)
 
     def lidar_for(self, frame: SyncedFrame) -> LidarCloud | None:
         """The kept cloud nearest ``frame``'s stamp within ``lidar_tolerance``, its points moved into the ego frame

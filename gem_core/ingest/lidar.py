@@ -160,6 +160,11 @@ class LidarBuffer:
     def __len__(self) -> int:
         return len(self._clouds)
 
+    @property
+    def newest_ns(self) -> int | None:
+        """The newest kept cloud's stamp, ns (None: none kept)."""
+        return self._stamps[-1] if self._stamps else None
+
     def reset(self) -> None:
         self._stamps.clear()
         self._clouds.clear()
