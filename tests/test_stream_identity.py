@@ -130,7 +130,10 @@ def replay_into_node(out: Path, node_args: tuple[str, ...], cfg=TINY_CFG):
             assert node.proc.poll() is None and time.monotonic() < deadline, node.output()
             time.sleep(0.1)
         rec.prime_camera_info(BAG)  # as the demo: the node may use the bag's first frame, as gem-bag-infer does
-        replay = subprocess.Popen([sys.executable, "-m", "bags.replay", str(BAG), "--reliable", "--delay", "1.5",
+        # --delay: discovery time before the first message; a node that misses the bag's first frames starts its
+        # keyframes on another phase of the 12 Hz cameras (measured: 1.5 s was not always enough with two test
+        # workers on two cores)
+        replay = subprocess.Popen([sys.executable, "-m", "bags.replay", str(BAG), "--reliable", "--delay", "4.0",
                                    "--topics", *replay_topics(BAG)], cwd=str(REPO), env=ros_env(domain),
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         replay_out, _ = replay.communicate(timeout=60.0)
