@@ -80,13 +80,15 @@ class TracedStreamer:
             (``model.encoder.set_inference_dtype``); it must not change afterwards (the graphs share its
             parameters but bake in its structure and precision).
         tolerance: largest absolute difference to eager accepted by the self-check.
+        trace_encoder: False leaves the encoder untraced (a caller that encodes elsewhere, e.g. on ONNX Runtime:
+            :meth:`encode` then refuses); the refiner graph is traced either way.
 
     Raises:
         ValueError: the model is in training mode, or the traced graphs do not reproduce eager (see
             :meth:`check`); RuntimeError from the tracer if the model cannot be traced.
     """
 
-    def __init__(self, model: GEM, tolerance: float = 1e-4) -> None:
+    def __init__(self, model: GEM, tolerance: float = 1e-4, trace_encoder: bool = True) -> None:
         if model.training:
             raise ValueError("TracedStreamer needs the model in eval mode (model.eval())")
         self.model = model
@@ -100,7 +102,8 @@ class TracedStreamer:
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
             images = example.images[:, -1]
-            self._encode = torch.jit.trace(_EncodeGraph(model), (images,), check_trace=False)
+            self._encode = (torch.jit.trace(_EncodeGraph(model), (images,), check_trace=False)
+                            if trace_encoder else None)
             features = [model.encode(example.images[:, k]) for k in range(self.cfg.num_history)]
             self.strides, self.image_size = features[0].strides, features[0].image_size
             refine = _RefineGraph(model, self.strides, self.image_size)
@@ -114,6 +117,8 @@ class TracedStreamer:
     @torch.inference_mode()
     def encode(self, images: Tensor) -> FrameFeatures:
         """Like ``GEM.encode``: images [1, N, 3, H, W] RGB in [0, 1] -> `FrameFeatures`."""
+        if self._encode is None:
+            raise ValueError("this TracedStreamer was built with trace_encoder=False: encode with the model")
         expected = (1, self.cfg.num_cameras, 3, *self.cfg.image_size)
         if tuple(images.shape) != expected:
             raise ValueError(f"traced encoder: images must be {list(expected)}, got {list(images.shape)}")
@@ -146,9 +151,11 @@ class TracedStreamer:
         inp = GEMInput.example(self.cfg, speed=11.0, seed=seed).to(self.device)
         inp.ego_state = inp.ego_state + torch.tensor([0.0, 0.3, 0.5, -0.2, 0.05], device=self.device)
         eager_feats = [self.model.encode(inp.images[:, k]) for k in range(self.cfg.num_history)]
-        traced_feats = [self.encode(inp.images[:, k]) for k in range(self.cfg.num_history)]
-        diff = max((a - b).abs().max().item() for fe, ft in zip(eager_feats, traced_feats)
-                   for a, b in zip(fe.levels, ft.levels))
+        diff = 0.0
+        if self._encode is not None:
+            traced_feats = [self.encode(inp.images[:, k]) for k in range(self.cfg.num_history)]
+            diff = max((a - b).abs().max().item() for fe, ft in zip(eager_feats, traced_feats)
+                       for a, b in zip(fe.levels, ft.levels))
         eager = self.model(inp, features=eager_feats)
         world, waypoints = self.forward(inp, eager_feats)
         for name in self._world_fields:

@@ -170,17 +170,6 @@ class StreamingEngine:
         self.grid = grid or self.cfg.grid
         self.splat_backend = splat_backend
         self.randomly_initialised = False
-        self.traced: TracedStreamer | None = None
-        self.runtime, self.runtime_note = "eager", ""
-        if runtime == "torchscript" and self.uses_lidar:
-            self.runtime_note = ("TorchScript not used: the model is LiDAR-initialised (anchor_init 'lidar') and "
-                                 "the traced refine graph takes no LiDAR cloud; running eager")
-        elif runtime == "torchscript":
-            try:
-                self.traced = TracedStreamer(self.model)
-                self.runtime = "torchscript"
-            except (RuntimeError, ValueError) as exc:  # the tracer's errors, or traced != eager
-                self.runtime_note = f"TorchScript unavailable ({type(exc).__name__}: {exc}); running eager"
         self.onnx_encoder: OnnxEncoder | None = None
         self.encoder_runtime, self.encoder_note = choose_encoder_runtime(encoder_runtime, self.device,
                                                                          self.encoder_dtype)
@@ -190,6 +179,18 @@ class StreamingEngine:
             except (RuntimeError, ValueError, ImportError) as exc:  # export / session errors, or ONNX != torch
                 self.encoder_runtime = "torch"
                 self.encoder_note = f"ONNX Runtime encoder unavailable ({type(exc).__name__}: {exc}); running torch"
+        self.traced: TracedStreamer | None = None
+        self.runtime, self.runtime_note = "eager", ""
+        if runtime == "torchscript" and self.uses_lidar:
+            self.runtime_note = ("TorchScript not used: the model is LiDAR-initialised (anchor_init 'lidar') and "
+                                 "the traced refine graph takes no LiDAR cloud; running eager")
+        elif runtime == "torchscript":
+            try:
+                # the encoder is traced only when it runs in torch (not on ONNX Runtime)
+                self.traced = TracedStreamer(self.model, trace_encoder=self.onnx_encoder is None)
+                self.runtime = "torchscript"
+            except (RuntimeError, ValueError) as exc:  # the tracer's errors, or traced != eager
+                self.runtime_note = f"TorchScript unavailable ({type(exc).__name__}: {exc}); running eager"
 
     @property
     def uses_lidar(self) -> bool:

@@ -56,6 +56,14 @@ def test_engine_with_the_onnx_encoder_forecasts_what_the_pytorch_one_does() -> N
     for name in ("means", "scales", "opacity", "vel_dyn", "logits"):
         torch.testing.assert_close(getattr(world_fast, name), getattr(world_ref, name), rtol=1e-3, atol=1e-4,
                                    msg=lambda m, n=name: f"{n}: {m}")
+    # TorchScript beside it traces the refiner only (the encoder runs on ONNX Runtime), and still checks it
+    traced = StreamingEngine(model, runtime="torchscript", encoder_runtime="onnxruntime")
+    assert traced.runtime == "torchscript" and traced.onnx_encoder is not None, traced.runtime_note
+    with pytest.raises(ValueError, match="trace_encoder=False"):
+        traced.traced.encode(inp.images[:, 0])
+    with torch.inference_mode():
+        world_traced, _ = traced.traced.forward(inp, feats_fast)
+    torch.testing.assert_close(world_traced.means, world_fast.means, rtol=1e-4, atol=1e-4)
 
 
 def test_runtime_choice_and_refusals() -> None:
