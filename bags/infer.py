@@ -231,13 +231,15 @@ def world_arrays(world: Any) -> dict[str, np.ndarray]:
 class InferOptions:
     """Attributes: horizons (s), min_probability (occupancy threshold), max_inferences (0 = all), progress (a
     progress bar), score (against the bag's ground truth when it has some; a dense splat of the Occ3D grid at
-    six times per forecast)."""
+    six times per forecast), splat_min_alpha (the written clouds' splat approximation, gem_core.splat.splat_sparse;
+    0 = exact; gem_node's ``splat_min_alpha`` default is 0.05; scoring always splats exactly)."""
 
     horizons: tuple[float, ...] = FORECAST_HORIZONS
     min_probability: float = 0.5
     max_inferences: int = 0
     progress: bool = True
     score: bool = True
+    splat_min_alpha: float = 0.0
 
 
 def future_ground_truth(ctx: BagContext, now: int, dt: float) -> list[tuple[np.ndarray, np.ndarray] | None]:
@@ -364,7 +366,8 @@ def run_inference(bag: Path, out_dir: Path, engine: StreamingEngine, opts: Infer
                     forecast = engine.forecast(frames, cam_to_ego, None if cloud is None else cloud.points)
                     lidar_forecasts += forecast.lidar_anchors > 0
                     now = forecast.observation_ns
-                    voxels = engine.occupancy(forecast, opts.horizons, opts.min_probability)
+                    voxels = engine.occupancy(forecast, opts.horizons, opts.min_probability,
+                                              min_alpha=opts.splat_min_alpha)
                     for horizon, vox in zip(opts.horizons, voxels):
                         pts = m.occupancy_points(vox.centres, vox.labels, probability=vox.probability)
                         writer.write(gem_occupancy_topic(horizon), now, m.pointcloud2(now, BASE_FRAME, pts))
@@ -432,6 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="auto",
                    help="what runs the image encoder (default %(default)s: ONNX Runtime on CPUs without AMX for a "
                         "float32 encoder, else PyTorch; as gem_node's parameter encoder_runtime)")
+    p.add_argument("--splat-min-alpha", type=float, default=0.0, metavar="A",
+                   help="splat approximation of the written clouds (default 0: exact); gem_node's parameter "
+                        "splat_min_alpha defaults to 0.05: pass that to get its clouds bit for bit")
     p.add_argument("--max-inferences", type=int, default=0, help="stop after N forecasts (0 = all)")
     p.add_argument("--occ3d-root", type=Path, help="score against this Occ3D-nuScenes folder's labels of the bag's "
                    "scene (gts/, annotations.json) instead of the bag's /occ3d/ground_truth")
@@ -456,7 +462,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                           stacklevel=1)
         engine = StreamingEngine.load(cfg, str(args.checkpoint or ""), args.device, args.encoder_precision,
                                       grid=OCC3D_GRID, encoder_runtime=args.encoder_runtime)
-        opts = InferOptions(tuple(args.horizons), args.min_probability, args.max_inferences, not args.quiet)
+        if not 0.0 <= args.splat_min_alpha < 0.5:
+            raise ValueError(f"--splat-min-alpha must be in [0, 0.5), got {args.splat_min_alpha}")
+        opts = InferOptions(tuple(args.horizons), args.min_probability, args.max_inferences, not args.quiet,
+                            splat_min_alpha=args.splat_min_alpha)
         occ3d = Occ3DLocator(args.occ3d_root) if args.occ3d_root is not None else None
         path, count, report = run_inference(args.bag, args.out, engine, opts, args.overwrite, occ3d)
     except (BagInputError, FileExistsError, FileNotFoundError, ValueError) as exc:

@@ -6,8 +6,8 @@ and the same Gaussian world.
 
 Both run the same model (the test harness's tiny SMALL: 256 Gaussians, 64 x 112 images, seed-0 weights,
 float32 encoder run by ONNX Runtime (the default where a CPU has no AMX, so that every machine runs it in a
-live node once), eager, torch splat, one thread, the exact splat: the node's ``splat_min_alpha`` set to 0 as
-gem-bag-infer's) through :class:`gem_core.streaming.StreamingEngine` and the same ingestion policy
+live node once), eager, torch splat, one thread, the node's default splat approximation ``splat_min_alpha``
+0.05, passed to gem-bag-infer as ``--splat-min-alpha``) through :class:`gem_core.streaming.StreamingEngine` and the same ingestion policy
 (:class:`gem_core.ingest.feed.KeyframeFeed`). Replay timing decides only which
 keyframes the live node gets to forecast (it skips a keyframe when the previous inference is still running,
 INFERENCE_BUSY), not which frames are keyframes: so the node's forecasts are matched to the offline ones by
@@ -37,6 +37,7 @@ from bags.typestore import bag_typestore
 from gem_core.config import SMALL, GridConfig
 from gem_core.streaming import StreamingEngine
 from gem_ros.conversions import read_occupancy_cloud, stamp_to_ns
+from gem_ros.params import NodeParams
 from gem_core.config import FORECAST_HORIZONS as HORIZONS
 from gem_tools.demo import Recorder, replay_topics
 from gem_tools.harness import REPO, TINY_MODEL_ARGS, NodeProcess, private_domain_id, ros_env
@@ -48,7 +49,7 @@ TINY_CFG = replace(SMALL, num_gaussians=256, image_size=(64, 112))
 TINY_GRID = GridConfig(x_range=(-16.0, 16.0), y_range=(-16.0, 16.0), z_range=(-1.0, 5.4), voxel_size=0.8)
 NODE_ARGS = (*TINY_MODEL_ARGS, "-p", "encoder_precision:=float32", "-p", "network_runtime:=eager",
              "-p", "encoder_runtime:=onnxruntime",
-             "-p", f"min_probability:={MIN_PROBABILITY}", "-p", "splat_min_alpha:=0.0", "-p", "publish_markers:=false",
+             "-p", f"min_probability:={MIN_PROBABILITY}", "-p", "publish_markers:=false",
              "-p", "max_world_age:=600.0")
 
 pytestmark = pytest.mark.skipif(not (BAG / "metadata.yaml").is_file(),
@@ -62,7 +63,9 @@ def offline_forecasts(out: Path, cfg=TINY_CFG) -> dict[int, dict]:
     try:
         engine = StreamingEngine.load(cfg, "", "cpu", "float32", grid=TINY_GRID, splat_backend="torch",
                                       encoder_runtime="onnxruntime")
-        opts = InferOptions(HORIZONS, MIN_PROBABILITY, progress=False, score=False)
+        # the node's default splat approximation (splat_min_alpha 0.05), given to gem-bag-infer too
+        opts = InferOptions(HORIZONS, MIN_PROBABILITY, progress=False, score=False,
+                            splat_min_alpha=NodeParams.splat_min_alpha)
         _, count, _ = run_inference(BAG, out, engine, opts)
     finally:
         torch.set_num_threads(threads)
