@@ -38,6 +38,7 @@ from gem_core.machine import machine_info  # noqa: E402
 from gem_core.backbone import ENCODER_PRECISIONS, encoder_inference_dtype  # noqa: E402
 from gem_core.config import FORECAST_HORIZONS, PRESETS, ModelConfig  # noqa: E402
 from gem_core.model import GEM, GEMInput  # noqa: E402
+from gem_core.ort_encoder import onnxruntime_available  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -66,8 +67,10 @@ def _median_ms(fn, device: torch.device, repeats: int, warmup: int = 2) -> float
 
 def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int,
                  encoder_dtype: torch.dtype = torch.float32, checkpoint: str | None = None,
-                 runtime: str = "eager") -> list[dict]:
-    """Rows {name, preset, device, encoder_dtype, runtime, median_ms, peak_mb, params} for one preset on one device."""
+                 runtime: str = "eager", encoder_runtime: str = "torch") -> list[dict]:
+    """Rows {name, preset, device, encoder_dtype, runtime, encoder_runtime, median_ms, peak_mb, params} for one
+    preset on one device; ``encoder_runtime`` "onnxruntime" encodes with gem_core.ort_encoder.OnnxEncoder (float32,
+    CPU), as gem_node does with ``encoder_runtime: auto`` on CPUs without AMX."""
     torch.manual_seed(0)
     if checkpoint:
         from gem_core.checkpoint import load_model
@@ -80,13 +83,20 @@ def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int
     inp = GEMInput.example(cfg).to(device)
     rows = []
     dtype_name = str(encoder_dtype).removeprefix("torch.")
+    onnx = None
+    if encoder_runtime == "onnxruntime":
+        from gem_core.ort_encoder import OnnxEncoder
+
+        onnx = OnnxEncoder(model.encoder, cfg.num_cameras, cfg.image_size)
     if runtime == "torchscript":
         from gem_core.runtime import TracedStreamer
 
-        traced = TracedStreamer(model)
+        traced = TracedStreamer(model, trace_encoder=onnx is None)
         encode, forward = traced.encode, lambda x, feats: traced.forward(x, feats)[0]
     else:
         encode, forward = model.encode, lambda x, feats: model(x, features=feats).world
+    if onnx is not None:
+        encode = onnx.encode
     with torch.inference_mode():
         cache = list(model(inp).frame_features)
         if device.type == "cuda":
@@ -125,6 +135,7 @@ def bench_preset(name: str, cfg: ModelConfig, device: torch.device, repeats: int
     for row in rows:
         row["encoder_dtype"] = dtype_name
         row["runtime"] = runtime
+        row["encoder_runtime"] = encoder_runtime
     return rows
 
 
@@ -140,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="encoder precision(s) (default: float32, plus what 'auto' picks if different)")
     parser.add_argument("--runtime", choices=("eager", "torchscript"), action="append",
                         help="network runtime(s) (default: both)")
+    parser.add_argument("--encoder-runtime", choices=("torch", "onnxruntime"), action="append",
+                        help="what runs the encoder (default: torch, plus onnxruntime for a float32 CPU encoder "
+                             "when it is installed)")
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
     if args.threads:
@@ -160,12 +174,22 @@ def main(argv: list[str] | None = None) -> int:
             dtype = encoder_inference_dtype(precision, device)
             if dtype not in dtypes:
                 dtypes.append(dtype)
-        for dtype, runtime in [(d, r) for d in dtypes for r in args.runtime or ["eager", "torchscript"]]:
-            for row in bench_preset(name, PRESETS[name], device, args.repeats, dtype, args.checkpoint, runtime):
+        combos = []
+        for dtype in dtypes:
+            fits_onnx = dtype == torch.float32 and device.type == "cpu"
+            default_encoders = ["torch"] + (["onnxruntime"] if fits_onnx and onnxruntime_available() else [])
+            for encoder_runtime in args.encoder_runtime or default_encoders:
+                if encoder_runtime == "onnxruntime" and not fits_onnx:
+                    continue  # ONNX Runtime runs the float32 encoder on the CPU only
+                combos += [(dtype, r, encoder_runtime) for r in args.runtime or ["eager", "torchscript"]]
+        for dtype, runtime, encoder_runtime in combos:
+            for row in bench_preset(name, PRESETS[name], device, args.repeats, dtype, args.checkpoint, runtime,
+                                    encoder_runtime):
                 if args.json:
                     print(json.dumps({**row, **machine_info()}), flush=True)
                 else:
                     print(f"{row['preset']:>16} {row['device']:>6} {row['encoder_dtype']:>8} {row['runtime']:>11} "
+                          f"{row['encoder_runtime']:>11} "
                           f"{row['name']:>16}: "
                           f"{row['median_ms']:9.1f} ms  peak {row['peak_mb']:8.0f} MiB  params {row['params']:,}",
                           flush=True)

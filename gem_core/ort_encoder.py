@@ -42,8 +42,9 @@ def choose_encoder_runtime(requested: str, device: torch.device | str, encoder_d
     """The encoder runtime to use and why (a sentence for the logs and /diagnostics).
 
     ``auto`` is ``onnxruntime`` on a CPU without AMX when the encoder runs float32 and onnxruntime is installed,
-    and ``torch`` otherwise: with AMX the bfloat16 PyTorch encoder is as fast (SMALL, 2 threads, Xeon with
-    AMX: 41 ms bfloat16 vs 43 ms ONNX Runtime float32), and on CUDA PyTorch is the runtime.
+    and ``torch`` otherwise: with AMX the bfloat16 PyTorch encoder is faster (``bench/model.py``, shipped SMALL,
+    2 threads, Xeon with AMX: encode_frame 26-29 ms bfloat16, 48-49 ms ONNX Runtime float32, 71-80 ms PyTorch
+    float32), and on CUDA PyTorch is the runtime.
 
     Raises:
         ValueError: an unknown runtime; ``onnxruntime`` on a non-CPU device, with a bfloat16 encoder, or
