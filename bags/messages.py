@@ -18,7 +18,7 @@ from bags.typestore import bag_typestore
 from gem_core.data.images import ImageConfig, ResizeCrop, decode_network_image, raw_network_image
 from gem_core.geometry import pose_matrix_wxyz
 from gem_core.ingest.errors import InputRejected, RejectReason
-from gem_core.ingest.lidar import CloudField, CloudPoints, xyz_points
+from gem_core.ingest.lidar import CloudField, CloudPoints, packed_points, xyz_points
 from gem_core.ingest.sync import NS
 
 # sensor_msgs/PointField datatypes <-> numpy dtypes (little endian).
@@ -299,8 +299,8 @@ def parse_pointcloud2(msg: Any) -> np.ndarray:
     if raw.size != msg.height * msg.row_step:
         raise ValueError(f"PointCloud2 (frame {msg.header.frame_id}) holds {raw.size} bytes, expected "
                          f"height*row_step = {msg.height * msg.row_step}")
-    rows = raw.reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step]
-    return np.ascontiguousarray(rows).reshape(-1).view(dtype).copy()
+    points = packed_points(raw, int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step))
+    return points.view(dtype).copy()
 
 
 LIDAR_POINT_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2")])

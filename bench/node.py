@@ -36,6 +36,7 @@ from sensor_msgs.msg import PointCloud2
 
 from gem_core.config import FORECAST_HORIZONS
 from gem_core.ingest.sync import NS
+from gem_core.config import PRESETS
 from gem_core.machine import machine_info
 from gem_ros.topics import occupancy_topic
 from gem_tools.harness import GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values, private_domain_id
@@ -128,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         samples: list[tuple[float, str, float]] = []   # (s since start, kind, ms) for --samples
         query_parts: dict[str, dict[str, float]] = {}  # wait / compute / reply -> call -> ms (diagnostics)
         sent_pass: dict[int, int] = {}               # stamp -> the pass of the loop it was last sent in
-        history_frames = int(round(2.0 * 2)) + 1     # 2 s of history at the model's 2 Hz keyframes, this one included
+        history_frames = PRESETS[args.preset].num_history  # the model's T frames (2 s at 2 Hz), this one included
         while time.monotonic() - start < args.duration:
             stamp = stamps[k % len(stamps)]
             sent_pass[stamp] = k // len(stamps)

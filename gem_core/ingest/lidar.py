@@ -53,6 +53,13 @@ class CloudPoints(NamedTuple):
     non_finite: int
 
 
+def packed_points(raw: np.ndarray, height: int, width: int, point_step: int, row_step: int) -> np.ndarray:
+    """The ``height * width`` points of a PointCloud2's bytes, row padding dropped: [height·width·point_step] uint8,
+    contiguous (view it with the points' structured dtype). ``raw`` holds ``height * row_step`` bytes."""
+    rows = raw.reshape(height, row_step)[:, :width * point_step]
+    return np.ascontiguousarray(rows).reshape(-1)
+
+
 def xyz_points(data: bytes | np.ndarray, fields: Sequence[CloudField], height: int, width: int, point_step: int,
                row_step: int, is_bigendian: bool) -> CloudPoints:
     """The finite x, y, z of a PointCloud2 (organised or not; its other fields ignored).
@@ -98,8 +105,7 @@ def xyz_points(data: bytes | np.ndarray, fields: Sequence[CloudField], height: i
     if count == 0:
         return CloudPoints(np.zeros((0, 3), np.float32), 0)
     dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
-    rows = raw.reshape(height, row_step)[:, :width * point_step]
-    arr = np.ascontiguousarray(rows).reshape(-1).view(dtype)
+    arr = packed_points(raw, height, width, point_step, row_step).view(dtype)
     xyz = np.stack([arr["x"], arr["y"], arr["z"]], -1).astype(np.float32)
     finite = np.isfinite(xyz).all(-1)
     return CloudPoints(xyz[finite], int(count - finite.sum()))
@@ -208,4 +214,4 @@ def cloud_at_observation(points: np.ndarray, cloud_pose: np.ndarray | None, obse
     return (pts.astype(np.float64) @ move[:3, :3].T + move[:3, 3]).astype(np.float32)
 
 
-__all__ = ["CloudField", "CloudPoints", "xyz_points", "cloud_in_base", "LidarCloud", "LidarBuffer", "cloud_at_observation"]
+__all__ = ["CloudField", "CloudPoints", "packed_points", "xyz_points", "cloud_in_base", "LidarCloud", "LidarBuffer", "cloud_at_observation"]
