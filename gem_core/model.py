@@ -230,21 +230,51 @@ class GEM(nn.Module):
         return torch.stack(rows)
 
     def lidar_anchor_positions(self, cloud: Tensor) -> Tensor:
-        """The LiDAR points a cloud's anchors start at: its points strictly inside the grid, subsampled evenly
-        (deterministic) to at most Q.
+        """The LiDAR points a cloud's anchors start at: its points strictly inside the grid, at most Q of them,
+        spread over space rather than over the scan (deterministic).
+
+        A spinning LiDAR puts most of its returns on the road near the ego, so taking every k-th point of
+        the scan spends the anchors there (the first ``SMALL_LIDAR`` run: 2,048 anchors mostly on road).
+        With more in-grid points than Q, the points are merged per occupancy voxel (``cfg.grid.voxel_size``;
+        the anchor is the mean of the voxel's points), and when more voxels than Q remain they are taken
+        round-robin over 4x-coarser cells: first one voxel of every coarse cell, then a second, ... so every
+        region the scan reached gets anchors before any region gets many.
 
         Args:
             cloud: [P, 3] metres, current ego frame.
 
         Returns:
-            [min(P_inside, Q), 3] metres (the first anchors of :meth:`initial_anchors`, in order).
+            [min(P_inside, Q), 3] metres (the first anchors of :meth:`initial_anchors`, in order); with at
+            most Q points inside, those points in their order.
         """
         lo, hi = self.anchor_low[:3], self.anchor_high[:3]
         inside = cloud[((cloud > lo) & (cloud < hi)).all(-1)]
-        count = min(inside.shape[0], self.cfg.num_gaussians)
-        if count == 0:
-            return inside[:0]
-        return inside[torch.arange(count, device=cloud.device) * inside.shape[0] // count]
+        q = self.cfg.num_gaussians
+        if inside.shape[0] <= q:
+            return inside
+        voxel = float(self.cfg.grid.voxel_size)
+        cells = ((inside - lo) / voxel).floor().long()                       # [P, 3] voxel indices, >= 0
+        dims = ((hi - lo) / voxel).ceil().long() + 1
+        key = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        uniq, inverse = torch.unique(key, return_inverse=True)                # sorted voxel keys
+        sums = torch.zeros(uniq.shape[0], 3, dtype=inside.dtype, device=inside.device).index_add_(0, inverse, inside)
+        counts = torch.zeros(uniq.shape[0], dtype=inside.dtype, device=inside.device).index_add_(
+            0, inverse, torch.ones_like(inside[:, 0]))
+        centres = sums / counts[:, None]                                      # [V, 3] one point per voxel
+        if centres.shape[0] <= q:
+            return centres
+        vc = torch.stack([uniq // (dims[1] * dims[2]), (uniq // dims[2]) % dims[1], uniq % dims[2]], -1) // 4
+        coarse = (vc[:, 0] * dims[1] + vc[:, 1]) * dims[2] + vc[:, 2]
+        order = torch.argsort(coarse, stable=True)                            # voxels grouped by coarse cell
+        sorted_coarse = coarse[order]
+        start = torch.ones_like(sorted_coarse, dtype=torch.bool)
+        start[1:] = sorted_coarse[1:] != sorted_coarse[:-1]
+        group_first = torch.cummax(torch.where(start, torch.arange(order.shape[0], device=order.device),
+                                               torch.zeros_like(order)), 0).values
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(order.shape[0], device=order.device) - group_first   # k-th voxel of its cell
+        pick = torch.argsort(rank * (coarse.max() + 1) + coarse, stable=True)[:q]
+        return centres[pick.sort().values]
 
     # ------------------------------------------------------------------------------------------------
     def _sampling_velocity(self, world: GaussianWorld | FullGaussianWorld) -> Tensor:

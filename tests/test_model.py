@@ -352,6 +352,34 @@ def test_lidar_anchor_initialisation() -> None:
         assert torch.isfinite(model(inp).world.means).all()
 
 
+def test_lidar_anchors_cover_the_scan_not_the_road_under_the_ego() -> None:
+    """A dense scan (far more points than Q, most of them on the road near the ego, as a spinning LiDAR
+    returns them) gives anchors spread over every region it reached: one per occupancy voxel (the mean of
+    its points), round-robin over coarse cells, deterministic."""
+    cfg = replace(FAST, anchor_init="lidar")               # Q = 256
+    model = GEM(cfg).eval()
+    gen = torch.Generator().manual_seed(0)
+    road = torch.rand(20_000, 3, generator=gen) * torch.tensor([8.0, 8.0, 0.1]) + torch.tensor([-4.0, -4.0, 0.0])
+    objects = torch.tensor([[20.0, 10.0, 1.0], [-30.0, 5.0, 2.0], [5.0, -35.0, 0.5]])
+    far = objects.repeat_interleave(40, 0) + torch.rand(120, 3, generator=gen) * 0.3   # 40 returns each
+    cloud = torch.cat([road, far, torch.tensor([[60.0, 0.0, 0.0]])])                   # + one outside the grid
+    anchors = model.lidar_anchor_positions(cloud)
+    assert anchors.shape == (256, 3)
+    torch.testing.assert_close(model.lidar_anchor_positions(cloud), anchors)           # deterministic
+    for obj in objects:                          # every distant object got an anchor, at its points' mean
+        assert torch.cdist(obj[None] + 0.15, anchors).min() < 0.2
+    near = (anchors[:, :2].abs() <= 4.0).all(-1)
+    assert near.sum() <= 256 - 3                 # ... the every-k-th-point rule would have given it none
+    every_kth = cloud[:-1][torch.arange(256) * 20_120 // 256]
+    assert (every_kth[:, :2].abs() > 4.0).any(-1).sum() <= 1
+    # one anchor per voxel: no two anchors share a 0.4 m voxel
+    cells = ((anchors - model.anchor_low[:3]) / cfg.grid.voxel_size).floor()
+    assert torch.unique(cells, dim=0).shape[0] == anchors.shape[0]
+    u = model.initial_anchors(1, [cloud])
+    means = model.anchor_low[:3] + (model.anchor_high[:3] - model.anchor_low[:3]) * u.sigmoid()[0, :, :3]
+    torch.testing.assert_close(means, anchors, atol=2e-3, rtol=0)
+
+
 def test_plan_pose_at_interpolates_from_the_origin() -> None:
     wp = torch.tensor([[[1.0, 0.0], [2.0, 1.0], [2.0, 2.0]]])
     torch.testing.assert_close(plan_pose_at(wp, 0.0), torch.tensor([[0.0, 0.0, 0.0]]))
