@@ -174,6 +174,10 @@ class TrainConfig:
     # ``deep_supervision_weight`` each; GaussianFormer / SparseBEV style). The plan reads the last block only.
     deep_supervision: bool = False
     deep_supervision_weight: float = 1.0
+    # Lovász on at most this many supervised voxels, drawn uniformly at random each step (0 = all of them).
+    # Its sort is most of a step on the 0.4 m grid (1.7 M supervised voxels over 7 times: ~9 s of 14 on one
+    # CPU thread); a uniform subset keeps the Jaccard ratios it is built on in expectation. CE uses all voxels.
+    lovasz_max_voxels: int = 0
 
     def __post_init__(self) -> None:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
@@ -181,6 +185,8 @@ class TrainConfig:
                              f"got {self.class_weights}")
         if not self.deep_supervision_weight >= 0:
             raise ValueError(f"TrainConfig.deep_supervision_weight must be >= 0, got {self.deep_supervision_weight}")
+        if self.lovasz_max_voxels < 0:
+            raise ValueError(f"TrainConfig.lovasz_max_voxels must be >= 0 (0 = all), got {self.lovasz_max_voxels}")
 
 
 

@@ -100,7 +100,8 @@ def occupancy_cross_entropy(probs: Tensor, labels: Tensor, mask: Tensor | None =
     return (w * nll).sum() / w.sum()
 
 
-def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, classes: str = "present") -> Tensor:
+def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, classes: str = "present",
+                   max_voxels: int = 0) -> Tensor:
     """Lovász-softmax loss (Berman et al. 2018), all classes processed at once.
 
     For every class c: fg = (label == c), errors e = |fg − p_c| sorted in decreasing order, and
@@ -112,6 +113,8 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, cl
         labels: [...] int64 class indices.
         mask: [...] bool, True = supervised; None = every voxel.
         classes: "present" (classes that appear in the supervised labels; Berman's default) or "all".
+        max_voxels: > 0: the loss of a uniform random subset of that many supervised voxels (torch's global
+            generator) when there are more; 0 = all of them.
 
     Returns:
         Scalar tensor; 0 (attached to the graph) when no voxel is supervised.
@@ -119,7 +122,12 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, mask: Tensor | None = None, cl
     _check_occupancy_inputs(probs, labels, mask)
     if classes not in ("present", "all"):
         raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
+    if max_voxels < 0:
+        raise ValueError(f"max_voxels must be >= 0 (0 = all), got {max_voxels}")
     flat_p, flat_l = _flatten_supervised(probs, labels, mask)
+    if 0 < max_voxels < flat_l.numel():
+        keep = torch.randperm(flat_l.numel(), device=flat_l.device)[:max_voxels]
+        flat_p, flat_l = flat_p[keep], flat_l[keep]
     if flat_l.numel() == 0:
         return probs.sum() * 0.0
     c = flat_p.shape[1]
@@ -235,7 +243,7 @@ def gem_loss(
     use_mask = mask if cfg.use_camera_mask else None
     weights = torch.tensor(cfg.class_weights, dtype=probs.dtype, device=probs.device) if cfg.class_weights else None
     ce = occupancy_cross_entropy(probs, labels, use_mask, class_weights=weights)
-    lov = lovasz_softmax(probs, labels, use_mask)
+    lov = lovasz_softmax(probs, labels, use_mask, max_voxels=cfg.lovasz_max_voxels)
     if waypoints is not None and target_waypoints is not None:
         plan = planning_mse(waypoints, target_waypoints)
     else:

@@ -537,6 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
     p.add_argument("--no-present", action="store_true",
                    help="do not supervise the present (t = 0); default: the present and the future times")
+    p.add_argument("--lovasz-max-voxels", type=int, metavar="N",
+                   help="Lovász on a uniform random subset of at most N supervised voxels per step "
+                        "(TrainConfig.lovasz_max_voxels; 0 = all): its sort dominates a step on the 0.4 m grid")
     p.add_argument("--deep-supervision", action="store_true",
                    help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",
@@ -592,6 +595,8 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         train_over["use_camera_mask"] = False
     if getattr(args, "no_present", False):
         train_over["supervise_present"] = False
+    if getattr(args, "lovasz_max_voxels", None) is not None:
+        train_over["lovasz_max_voxels"] = args.lovasz_max_voxels
     if getattr(args, "deep_supervision", False):
         train_over["deep_supervision"] = True
     if args.class_weights and args.class_weights != "balanced":

@@ -121,6 +121,28 @@ def test_lovasz_ignores_masked_voxels():
     assert lovasz_softmax(probs, labels, torch.zeros(5, dtype=torch.bool)).item() == 0.0
 
 
+def test_lovasz_on_a_voxel_subset_estimates_the_whole():
+    """``max_voxels``: the loss of a uniform random subset, close to the full loss on a large grid; a bound at or
+    above the supervised count changes nothing; the subset's gradient reaches only its voxels."""
+    gen = torch.Generator().manual_seed(3)
+    labels = torch.randint(0, 4, (60_000,), generator=gen)
+    probs = torch.softmax(torch.randn(60_000, 4, generator=gen) + 2.0 * torch.nn.functional.one_hot(labels, 4), -1)
+    mask = torch.rand(60_000, generator=gen) > 0.2
+    full = lovasz_softmax(probs, labels, mask)
+    torch.testing.assert_close(lovasz_softmax(probs, labels, mask, max_voxels=int(mask.sum())), full)
+    torch.manual_seed(0)
+    estimates = torch.stack([lovasz_softmax(probs, labels, mask, max_voxels=6_000) for _ in range(8)])
+    assert (estimates - full).abs().max() < 0.02, (estimates, full)
+    leaf = probs.clone().requires_grad_(True)
+    lovasz_softmax(leaf, labels, mask, max_voxels=1_000).backward()
+    touched = (leaf.grad.abs().sum(-1) > 0)
+    assert 0 < touched.sum() <= 1_000 and not touched[~mask].any()
+    with pytest.raises(ValueError, match="max_voxels"):
+        lovasz_softmax(probs, labels, mask, max_voxels=-1)
+    with pytest.raises(ValueError, match="lovasz_max_voxels"):
+        TrainConfig(lovasz_max_voxels=-1)
+
+
 def test_planning_mse_and_total_weights():
     pred = torch.tensor([[[1.0, 0.0], [2.0, 1.0]]])
     gt = torch.tensor([[[1.0, 1.0, 0.3], [2.0, 3.0, 0.1]]])
