@@ -8,6 +8,10 @@ WORLD_SIZE > 1; ``--ddp`` forces the process group even for one process, e.g. gl
 
 Quick runs may supervise on a coarser grid (``--grid-voxel 1.6``): the model splats on that grid and the
 labels are coarsened to it with :func:`gem_core.losses.coarsen_labels` (occupied classes win over free).
+A coarse grid teaches coarse occupancy: a coarse voxel is occupied when any of its fine voxels is, so a model
+trained only at 0.8 m fills both 0.4 m layers of the one-voxel road (the shipped SMALL model until stage 5:
+present IoU 34 % on the 0.4 m grid; 100 steps at 0.4 m: 61 %). Finish on the label grid; there
+``--lovasz-max-voxels`` keeps the Lovász sort affordable on a CPU.
 
 Examples::
 

@@ -45,10 +45,12 @@ def generate_heldout_scene(out: Path) -> Path:
 
 
 def score(model, data: str, split: str, baseline: str = "none", method: str = "", stride: int = 1) -> dict:
-    """gem-eval scores (camera mask on) of ``model`` over every ``stride``-th sample of a split."""
+    """gem-eval scores (camera mask on) of ``model`` over every ``stride``-th sample of a split (with the
+    LiDAR clouds a LiDAR-initialised model starts from)."""
     from torch.utils.data import Subset
 
-    dataset = build_dataset(RunOptions(data=data, version="v1.0-synth", split=split), SMALL)
+    dataset = build_dataset(RunOptions(data=data, version="v1.0-synth", split=split),
+                            SMALL if model is None else model.cfg)
     if stride > 1:
         dataset = Subset(dataset, list(range(0, len(dataset), stride)))
     with torch.no_grad():
@@ -124,12 +126,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-fixed", action="store_true", help="only the held-out table (keep the fixed-scene claim)")
     p.add_argument("--heldout", help="a gem-synth dataset of a seed never trained on (scored whole, targets checked)")
     p.add_argument("--heldout-note", help="how --heldout was made (stored in the card)")
+    p.add_argument("--name", default="GEM SMALL (shipped)", help="the model's row name")
+    p.add_argument("--any-preset", action="store_true",
+                   help="accept a checkpoint of another configuration than SMALL (e.g. SMALL_LIDAR)")
     args = p.parse_args(argv)
     torch.manual_seed(0)
-    model, _ = load_model(args.checkpoint, SMALL)
+    model, _ = load_model(args.checkpoint, None if args.any_preset else SMALL)
     k = args.stride
+    name = args.name
     rows = {
-        "GEM SMALL (shipped)": score(model, args.data, "val", method="GEM SMALL (shipped)", stride=k),
+        name: score(model, args.data, "val", method=name, stride=k),
         "motion off": score(model, args.data, "val", "motion-off", method="motion off", stride=k),
     }
     if args.unified:
@@ -137,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         rows["unified velocity"] = score(unified, args.data, "val", method="unified velocity", stride=k)
     rows["copy last GT"] = score(None, args.data, "val", "copy-last", method="copy last GT", stride=k)
     print_rows(rows)
-    model_d, off_d = rows["GEM SMALL (shipped)"]["dynamic"], rows["motion off"]["dynamic"]
+    model_d, off_d = rows[name]["dynamic"], rows["motion off"]["dynamic"]
     beats = {h: model_d[h] is not None and off_d[h] is not None and model_d[h] > off_d[h] for h in ("2s", "3s")}
     print(f"shipped model beats motion-off on the dynamic classes: 2 s {beats['2s']}, 3 s {beats['3s']}")
     out = Path(args.out)
@@ -145,12 +151,12 @@ def main(argv: list[str] | None = None) -> int:
     card["heldout_val"] = rows
     card["heldout_val_stride"] = k
     card["beats_motion_off_dynamic"] = beats
-    card["heldout_val_targets"] = target_check({"GEM": rows["GEM SMALL (shipped)"], "motion off": rows["motion off"],
+    card["heldout_val_targets"] = target_check({"GEM": rows[name], "motion off": rows["motion off"],
                                                 "copy last GT": rows["copy last GT"]})
     print(f"targets on the val scenes: {card['heldout_val_targets']}")
     if args.heldout:
         seed_rows = {
-            "GEM": score(model, args.heldout, "all", method="GEM SMALL (shipped)"),
+            "GEM": score(model, args.heldout, "all", method=name),
             "motion off": score(model, args.heldout, "all", "motion-off", method="motion off"),
             "copy last GT": score(None, args.heldout, "all", "copy-last", method="copy last GT"),
         }
