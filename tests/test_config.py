@@ -41,6 +41,7 @@ TRAIN_TABLE = {
     "class_weights": (),  # unweighted CE, as the paper
     "supervise_present": True,  # the paper supervises every training timestamp, t = 0 included
     "deep_supervision": False, "deep_supervision_weight": 1.0,
+    "lovasz_max_voxels": 0,  # Lovász on every supervised voxel (gem-train --lovasz-max-voxels subsamples)
 }
 
 

@@ -52,12 +52,6 @@ def read_inputs(bag: Path, until_ns: int) -> dict[str, list[tuple[int, bytes]]]:
     return out
 
 
-def static_iou(pred: np.ndarray, gt: np.ndarray) -> float:
-    """IoU of the static-class occupied voxels of two dense label grids (every voxel)."""
-    a, b = np.isin(pred, STATIC), np.isin(gt, STATIC)
-    return float((a & b).sum() / max((a | b).sum(), 1))
-
-
 def static_miou(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float:
     """Occ3D's protocol on the static classes: the mean over the static classes present in ``gt`` of each class's
     IoU on the camera-visible voxels (``mask``). Dense [X, Y, Z] label grids."""
@@ -132,12 +126,14 @@ def test_forecast_cloud_matches_the_ground_truth_of_its_header(forecast_run):
     """Each 3 s cloud scored against the ground truth k keyframes from its header stamp (k = -4 ... +6, every
     offset all five observations have), averaged over the five: offset 0 must be the best. One observation
     alone is too noisy on this scene, whose straight road repeats every few metres, for a model this small.
-    Measured (2026-12-16): 0.231 at offset 0, 0.227 at -0.5 s, 0.147 at +3 s; the clouds of the previous node
-    (ego frame at observation + 3 s) peaked at -2.0 s (0.230) and scored 0.210 at offset 0."""
+    Measured (2026-12-16, stage-4 model): 0.231 at offset 0, 0.227 at -0.5 s, 0.147 at +3 s; the clouds of the
+    previous node (ego frame at observation + 3 s) peaked at -2.0 s (0.230) and scored 0.210 at offset 0.
+    Stage-5 model (2026-12-18): 0.523 at offset 0, 0.500 at -0.5 s, 0.454 at +0.5 s, 0.288 at +3 s. (A whole-grid
+    check, invisible voxels included, was dropped with that model: it predicts nothing where no camera sees, so
+    the unobservable volume decided it.)"""
     node, probe, clouds, truth, _ = forecast_run
     offsets = range(-4, 7)                                          # keyframes (0.5 s) from the header stamp
     masked = {k: [] for k in offsets}
-    occupied = {k: [] for k in offsets}
     for stamp, cloud in clouds.items():
         assert cloud.header.frame_id == "base_link"
         pts = read_occupancy_cloud(cloud)
@@ -145,14 +141,12 @@ def test_forecast_cloud_matches_the_ground_truth_of_its_header(forecast_run):
         for k in offsets:
             labels, mask = truth[stamp + k * NS // 2]
             masked[k].append(static_miou(pred, labels, mask))
-            occupied[k].append(static_iou(pred, labels))
     score = {k: float(np.mean(v)) for k, v in masked.items()}
     table = ", ".join(f"{k * 0.5:+.1f}s={v:.3f}" for k, v in score.items())
     print("static mIoU (camera-visible) of the 3 s clouds against the keyframe k from their header:", table)
     assert max(score, key=score.get) == 0, f"static mIoU per offset from the header stamp: {table}"
-    # over the whole grid (visible or not) the frame ego-travel later, where the old clouds' points were, loses too
-    whole = {k: float(np.mean(v)) for k, v in occupied.items()}
-    assert whole[0] > whole[6], whole
+    # ... and by a clear margin over the ego frame 3 s later, where the old clouds' points were
+    assert score[0] > score[6] + 0.05, f"static mIoU per offset from the header stamp: {table}"
 
 
 def test_query_and_odom_output_frame(forecast_run):
