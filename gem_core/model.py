@@ -267,10 +267,7 @@ class GEM(nn.Module):
         coarse = (vc[:, 0] * dims[1] + vc[:, 1]) * dims[2] + vc[:, 2]
         order = torch.argsort(coarse, stable=True)                            # voxels grouped by coarse cell
         sorted_coarse = coarse[order]
-        start = torch.ones_like(sorted_coarse, dtype=torch.bool)
-        start[1:] = sorted_coarse[1:] != sorted_coarse[:-1]
-        group_first = torch.cummax(torch.where(start, torch.arange(order.shape[0], device=order.device),
-                                               torch.zeros_like(order)), 0).values
+        group_first = torch.searchsorted(sorted_coarse, sorted_coarse)      # index of each cell's first voxel
         rank = torch.empty_like(order)
         rank[order] = torch.arange(order.shape[0], device=order.device) - group_first   # k-th voxel of its cell
         pick = torch.argsort(rank * (coarse.max() + 1) + coarse, stable=True)[:q]
