@@ -125,9 +125,12 @@ def test_the_cloud_starts_the_anchors_and_bad_clouds_are_counted() -> None:
         diag = probe.wait_for(lambda: int(_diag(probe).get("lidar_points_last_forecast", 0) or 0) > 0, 10.0)
         values = _diag(probe)
         assert diag, values
-        assert values["lidar_topic"] == LIDAR and int(values["lidar_clouds_received"]) >= 5, values
+        # best-effort sensor QoS may lose a cloud sent before the match settled: count what arrived
+        received = int(values["lidar_clouds_received"])
+        assert values["lidar_topic"] == LIDAR and 3 <= received <= k + 1, values
         assert values["lidar_points_last_forecast"] == "30" and values["lidar_anchors_last_forecast"] == "30", values
-        assert int(values["lidar_points_non_finite"]) >= 2 * 5 and values["lidar_offset_ms_last_forecast"] == "+0.0"
+        assert int(values["lidar_points_non_finite"]) == 2 * received, values  # two NaN points in each cloud
+        assert values["lidar_offset_ms_last_forecast"] == "+0.0", values
         assert values["network_runtime"] == "eager" and "LiDAR" in values["network_runtime_reason"], values
 
         # The cloud reached the model: the ego drives straight at 5 m/s and the cloud carries the keyframe's
