@@ -89,6 +89,8 @@ class RunOptions:
             only, as a streaming model sees them (cached features); about halves a CPU step.
         ddp: force a process group (and DDP) even for WORLD_SIZE = 1.
         progress: show a tqdm bar (rank 0 only).
+        log_every: print one line every N steps to stderr (rank 0; medians of those N steps: losses and
+            seconds per step) — feedback for an unattended run's log file; 0 = none.
         encoder_precision: "float32" (default) or "bfloat16": mixed precision for the image encoder only
             (ResNet + FPN under autocast, float32 weights, gradients and features; see
             ``ImageEncoder.set_training_dtype``) — a faster CPU step where the CPU has AMX.
@@ -113,6 +115,7 @@ class RunOptions:
     history_grad: bool = True
     ddp: bool = False
     progress: bool = True
+    log_every: int = 0
     encoder_precision: str = "float32"
     occ3d_root: str | None = None
     backbone_weights: str | None = None
@@ -283,6 +286,16 @@ def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
     return dataset
 
 
+def _log_steps(records: list[dict[str, float]], seconds: list[float], step: int, total: int) -> None:
+    """One progress line for a log file: the medians of the last steps' loss terms and durations."""
+    def med(values: list[float]) -> float:
+        return float(np.median(values))
+
+    terms = " ".join(f"{k}={med([r[k] for r in records]):.4f}" for k in ("total", "ce", "lovasz", "plan"))
+    print(f"gem-train: step {step}/{total} {terms} lr={records[-1]['lr']:.3g} {med(seconds):.2f} s/step "
+          f"(medians of {len(records)} steps)", file=sys.stderr, flush=True)
+
+
 def balanced_class_weights(dataset: Dataset, label_grid: GridConfig, model_grid: GridConfig, every: int = 8,
                            max_weight: float = 20.0) -> tuple[float, ...]:
     """CE class weights from the training labels: w_c = clip(sqrt(f_ref / f_c), 1, max_weight), free = 1.
@@ -448,6 +461,7 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
         return save_checkpoint(out_dir / name, model, model_cfg, train_config=train_cfg, optimizer=optimizer,
                                scheduler=scheduler, epoch=epoch, step=step, metrics=metrics)
 
+    step_seconds: list[float] = []
     started = time.perf_counter()
     end_step = total_steps if options.stop_after is None else min(total_steps, step + options.stop_after)
     epoch = start_epoch
@@ -480,6 +494,9 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
                       "lovasz": float(terms.lovasz.detach()), "plan": float(terms.plan.detach()),
                       "lr": scheduler.get_last_lr()[0]}
             history.append(record)
+            step_seconds.append(time.perf_counter() - t0)
+            if rank == 0 and options.log_every and step % options.log_every == 0:
+                _log_steps(history[-options.log_every:], step_seconds[-options.log_every:], step, total_steps)
             if bar is not None:
                 rate = batch.batch_size * world / max(time.perf_counter() - t0, 1e-9)
                 bar.set_postfix(loss=f"{record['total']:.3f}", ce=f"{record['ce']:.3f}",
@@ -560,6 +577,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--ddp", action="store_true", help="use a process group even with WORLD_SIZE=1 (smoke tests)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--log-every", type=int, metavar="N",
+                   help="print a line of medians every N steps (default: 50 with --no-progress, else none)")
     p.add_argument("--debug", action="store_true", help="on an error, print the traceback (default: one line)")
     return p
 
@@ -626,6 +645,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args: argparse.Namespace) -> int:
     model_cfg, train_cfg = configs_from_args(args)
+    if args.log_every is not None and args.log_every < 0:
+        raise SystemExit(f"gem-train: --log-every {args.log_every}: expected N >= 0 (0 = no log lines)")
     resume = args.resume
     if resume == "auto":
         candidate = Path(args.out) / "last.pt"
@@ -638,6 +659,7 @@ def _main(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every, history_grad=not args.no_history_grad, ddp=args.ddp,
         encoder_precision=args.encoder_precision,
         progress=not args.no_progress,
+        log_every=args.log_every if args.log_every is not None else (50 if args.no_progress else 0),
         occ3d_root=args.occ3d_root, backbone_weights=args.backbone_weights,
     )
     if args.backbone_weights:

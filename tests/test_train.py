@@ -9,7 +9,6 @@ mIoU on those samples reaches 0.8.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import replace
 
@@ -221,6 +220,8 @@ def test_resume_continues_where_it_stopped(synth_root, tmp_path):
     resumed = train(cfg, tc, _options(synth_root, tmp_path / "b", max_steps=4, samples=2,
                                       resume=str(tmp_path / "b" / "last.pt")), dataset=dataset)
     assert resumed.steps == 4 and [r["step"] for r in resumed.history] == [3, 4]
+    # the resumed steps see the same batches and weights as the uninterrupted run's steps 3 and 4
+    assert [r["total"] for r in resumed.history] == pytest.approx([r["total"] for r in straight.history[2:]], rel=1e-4)
     a = load_checkpoint(tmp_path / "a" / "final.pt")
     b = load_checkpoint(tmp_path / "b" / "final.pt")
     assert b.step == 4
@@ -231,7 +232,7 @@ def test_resume_continues_where_it_stopped(synth_root, tmp_path):
                                                            resume=str(tmp_path / "b" / "last.pt")), dataset=dataset)
 
 
-def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch):
+def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch, capsys):
     """gem-train through DistributedDataParallel + DistributedSampler with gloo, world size 1."""
     import socket
 
@@ -249,7 +250,10 @@ def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch):
     rc = main(["--data", str(synth_root), "--version", DEFAULT_VERSION, "--split", "all", "--preset", "SMALL",
                "--num-gaussians", "64", "--num-cameras", "1", "--num-history", "2", "--image-size", "32", "64",
                "--grid-voxel", "1.6", "--max-steps", "2", "--samples", "2", "--device", "cpu", "--ddp",
-               "--out", str(out), "--no-progress"])
+               "--out", str(out), "--no-progress", "--log-every", "1"])
     assert rc == 0
+    log = capsys.readouterr().err
+    for step in (1, 2):  # without a bar, --log-every prints a line of medians per N steps
+        assert f"gem-train: step {step}/2 total=" in log and " s/step (medians of 1 steps)" in log, log
     ck = load_checkpoint(out / "final.pt")
     assert ck.step == 2 and ck.model_config.num_gaussians == 64 and not any(k.startswith("module.") for k in ck.model_state)
