@@ -33,13 +33,12 @@ def grow(state: dict[str, torch.Tensor], model: GEM, q_new: int, jitter_m: float
     extra = q_new - q_old
     src = torch.arange(extra) % q_old
     low, high = model.anchor_low.float(), model.anchor_high.float()
-    unit = torch.sigmoid(logits[src])
-    step = torch.zeros(extra, 4)
-    step[:, :2] = torch.randn(extra, 2, generator=generator) * jitter_m / (high[:2] - low[:2])
-    unit = (unit + step).clamp(0.01, 0.99)
+    copies = logits[src].clone()
+    step = torch.randn(extra, 2, generator=generator) * jitter_m / (high[:2] - low[:2])
+    copies[:, :2] = torch.logit((torch.sigmoid(copies[:, :2]) + step).clamp(0.005, 0.995))  # x, y only
     noise = torch.randn(extra, embed.shape[1], generator=generator) * embed.std() * 0.1
     out = dict(state)
-    out["anchor_logits"] = torch.cat([logits, torch.logit(unit)])
+    out["anchor_logits"] = torch.cat([logits, copies])
     out["gaussian_embed"] = torch.cat([embed, embed[src] + noise])
     return out
 
