@@ -66,11 +66,15 @@ the library's name carries it, so builds for different targets sit side by side.
 def _flags() -> tuple[str, ...]:
     """-march=native: the kernel's lanes vectorise for this CPU (AVX2 or AVX-512: the host's own instruction set,
     chosen when it is built on the machine that runs it); -mprefer-vector-width=512: use the full AVX-512 width
-    where the target has it (GCC otherwise prefers 256-bit vectors on these cores; ignored without AVX-512)."""
+    where the target has it (GCC otherwise prefers 256-bit vectors on these cores; ignored without AVX-512).
+    -fno-trapping-math: floating-point exceptions are never trapped here, so GCC may turn the lanes' selects
+    (clamps, the cut-off test) into blends; without it GCC 12 left the AVX2 build's lane loop scalar (AVX-512
+    has masked instructions and was vectorised either way). Values are unchanged: no reassociation, no fast-math."""
+    base = ("-O3", "-fopenmp", "-ffp-contract=fast", "-fno-trapping-math")
     if platform.machine() not in ("x86_64", "AMD64"):
-        return ("-O3", "-fopenmp", "-ffp-contract=fast")
+        return base
     march = os.environ.get(MARCH_ENV, "") or "native"
-    return ("-O3", "-fopenmp", "-ffp-contract=fast", f"-march={march}", "-mprefer-vector-width=512")
+    return (*base, f"-march={march}", "-mprefer-vector-width=512")
 
 
 def _extension_name() -> str:

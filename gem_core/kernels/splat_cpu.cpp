@@ -110,8 +110,9 @@ inline void visit_voxels(const scalar_t* mu, const scalar_t* P, scalar_t o, cons
       scalar_t d2b[kChunk], gb[kChunk];
       for (int64_t kc = klo; kc <= khi; kc += kChunk) {
         const int64_t len = std::min<int64_t>(kChunk, khi - kc + 1);
-        for (int64_t u = 0; u < len; ++u) {
-          const scalar_t dz = static_cast<scalar_t>(g.z0) + (static_cast<scalar_t>(kc + u) + scalar_t(0.5)) * vs - mu[2];
+        const int32_t k32 = static_cast<int32_t>(kc), len32 = static_cast<int32_t>(len);  // see visit_rows
+        for (int32_t u = 0; u < len32; ++u) {
+          const scalar_t dz = static_cast<scalar_t>(g.z0) + (static_cast<scalar_t>(k32 + u) + scalar_t(0.5)) * vs - mu[2];
           const scalar_t d2 = c0 + dz * (scalar_t(2) * bz + p22 * dz);
           d2b[u] = d2;
           gb[u] = exp_nonpositive(scalar_t(-0.5) * (d2 > 0 ? d2 : scalar_t(0)));
@@ -167,8 +168,11 @@ inline void visit_rows(const scalar_t* mu, const scalar_t* P, scalar_t o, const 
       scalar_t ab[kLanes];
       for (int64_t kc = klo; kc <= khi; kc += kLanes) {
         const int64_t len = std::min<int64_t>(kLanes, khi - kc + 1);
-        for (int64_t u = 0; u < kLanes; ++u) {
-          const scalar_t dz = static_cast<scalar_t>(g.z0) + (static_cast<scalar_t>(kc + u) + scalar_t(0.5)) * vs - mu[2];
+        // The voxel index as int32 (the same value, exactly representable): AVX2 has no int64 -> float vector
+        // conversion, and an int64 index kept GCC from vectorising this loop for AVX2 targets.
+        const int32_t k32 = static_cast<int32_t>(kc);
+        for (int32_t u = 0; u < static_cast<int32_t>(kLanes); ++u) {
+          const scalar_t dz = static_cast<scalar_t>(g.z0) + (static_cast<scalar_t>(k32 + u) + scalar_t(0.5)) * vs - mu[2];
           const scalar_t d2 = c0 + dz * (scalar_t(2) * bz + p22 * dz);
           const scalar_t gv = exp_nonpositive(scalar_t(-0.5) * (d2 > 0 ? d2 : scalar_t(0)));
           scalar_t a = o * gv;
