@@ -494,11 +494,11 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
                       "lovasz": float(terms.lovasz.detach()), "plan": float(terms.plan.detach()),
                       "lr": scheduler.get_last_lr()[0]}
             history.append(record)
-            step_seconds.append(time.perf_counter() - t0)
+            step_seconds.append(max(time.perf_counter() - t0, 1e-9))
             if rank == 0 and options.log_every and step % options.log_every == 0:
                 _log_steps(history[-options.log_every:], step_seconds[-options.log_every:], step, total_steps)
             if bar is not None:
-                rate = batch.batch_size * world / max(time.perf_counter() - t0, 1e-9)
+                rate = batch.batch_size * world / step_seconds[-1]
                 bar.set_postfix(loss=f"{record['total']:.3f}", ce=f"{record['ce']:.3f}",
                                 lov=f"{record['lovasz']:.3f}", plan=f"{record['plan']:.3f}",
                                 sps=f"{rate:.2f}", refresh=False)
