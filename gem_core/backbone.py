@@ -197,11 +197,14 @@ class FrameFeatures:
         levels: per FPN level used by the sampler, [B, N, C, H_l, W_l].
         strides: the levels' strides in pixels (e.g. (8, 16, 32)).
         image_size: (H, W) pixels of the images the features came from (intrinsics refer to these).
+        depth: [B, N, NB, H/8, W/8] per-pixel depth distribution (softmax over ``ModelConfig.depth_bins`` bins)
+            of a model with a depth head, else None.
     """
 
     levels: tuple[Tensor, ...]
     strides: tuple[int, ...]
     image_size: tuple[int, int]
+    depth: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -211,11 +214,27 @@ class FrameFeatures:
     def num_cameras(self) -> int:
         return int(self.levels[0].shape[1])
 
+    def tensors(self) -> tuple[Tensor, ...]:
+        """The levels, then the depth distribution if there is one (a flat tuple for traced / exported graphs)."""
+        return self.levels + (() if self.depth is None else (self.depth,))
+
+    @classmethod
+    def from_tensors(cls, tensors, strides: tuple[int, ...], image_size: tuple[int, int],
+                     has_depth: bool) -> FrameFeatures:
+        """Inverse of `tensors`: ``len(strides)`` levels, then the depth distribution when ``has_depth``."""
+        tensors = tuple(tensors)
+        if len(tensors) != len(strides) + int(has_depth):
+            raise ValueError(f"FrameFeatures.from_tensors: {len(tensors)} tensors for {len(strides)} levels"
+                             f"{' + depth' if has_depth else ''}")
+        return cls(tensors[:len(strides)], tuple(strides), tuple(image_size), tensors[-1] if has_depth else None)
+
     def detach(self) -> FrameFeatures:
-        return FrameFeatures(tuple(x.detach() for x in self.levels), self.strides, self.image_size)
+        return FrameFeatures(tuple(x.detach() for x in self.levels), self.strides, self.image_size,
+                             None if self.depth is None else self.depth.detach())
 
     def to(self, device: torch.device | str) -> FrameFeatures:
-        return FrameFeatures(tuple(x.to(device) for x in self.levels), self.strides, self.image_size)
+        return FrameFeatures(tuple(x.to(device) for x in self.levels), self.strides, self.image_size,
+                             None if self.depth is None else self.depth.to(device))
 
 
 ENCODER_PRECISIONS = ("auto", "float32", "bfloat16")
@@ -265,6 +284,13 @@ class ImageEncoder(nn.Module):
         self.fpn = FPN(self.resnet.out_channels, cfg.fpn_channels)
         self.strides = tuple(cfg.fpn_strides)
         self.frozen_bn = cfg.backbone_frozen_bn
+        # Depth head on the stride-8 level (ModelConfig.depth_bins > 0): logits of the per-pixel depth bins.
+        self.depth_head = None if not cfg.depth_bins else nn.Sequential(
+            nn.Conv2d(cfg.fpn_channels, cfg.fpn_channels, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(cfg.fpn_channels, cfg.depth_bins, 1))
+        if self.depth_head is not None:  # start uniform over the bins (the loss starts at log(bins))
+            nn.init.zeros_(self.depth_head[-1].weight)
+            nn.init.zeros_(self.depth_head[-1].bias)
         self.inference_dtype = torch.float32  # see set_inference_dtype / set_training_dtype
         self.training_dtype = torch.float32
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -312,15 +338,23 @@ class ImageEncoder(nn.Module):
         b, n, _, h, w = images.shape
         x = (images.reshape(b * n, 3, h, w) - self.mean) / self.std
         dtype = self.training_dtype if self.training else self.inference_dtype
+        depth_logits = None
         if dtype != torch.float32:
             with torch.autocast(device_type=x.device.type, dtype=dtype):
                 pyramid = self.fpn(self.resnet(x.contiguous(memory_format=torch.channels_last)))
+                if self.depth_head is not None:
+                    depth_logits = self.depth_head(pyramid[0]).float().contiguous()
             pyramid = tuple(p.float().contiguous() for p in pyramid)
         else:
             pyramid = self.fpn(self.resnet(x))
+            if self.depth_head is not None:
+                depth_logits = self.depth_head(pyramid[0])
         by_stride = dict(zip((8, 16, 32), pyramid))
         levels = tuple(by_stride[s].reshape(b, n, *by_stride[s].shape[1:]) for s in self.strides)
-        return FrameFeatures(levels=levels, strides=self.strides, image_size=(h, w))
+        depth = None
+        if depth_logits is not None:
+            depth = torch.softmax(depth_logits, dim=1).reshape(b, n, *depth_logits.shape[1:])
+        return FrameFeatures(levels=levels, strides=self.strides, image_size=(h, w), depth=depth)
 
 
 __all__ = ["ENCODER_PRECISIONS", "cpu_has_amx", "encoder_inference_dtype", "IMAGENET_MEAN", "IMAGENET_STD", "BasicBlock",

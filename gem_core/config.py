@@ -101,6 +101,9 @@ class ModelConfig:
     rectify_scale: float = 1.0           # bound of one block's anchor step (logit units, normalised)
     time_span: tuple[float, float] = (-2.0, 3.0)   # s, range of the temporal anchors μ_t
     sampler_checkpointing: bool = True   # recompute per-camera samples in backward (saves GPU memory)
+    # --- depth-aware sampling (off with depth_bins = 0) --------------------------------------------
+    depth_bins: int = 0                  # bins of the per-pixel depth distribution predicted at stride 8
+    depth_range: tuple[float, float] = (1.0, 61.0)  # m, camera depth the (uniform) bins cover
     # --- heads -----------------------------------------------------------------------------------
     scale_range: tuple[float, float] = (0.05, 2.0)  # m, bounds of the spatial scales
     sigma_t_min: float = 0.05            # s, lower bound of the temporal scale σ_t
@@ -138,6 +141,12 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.scale_range must be (low, high) with 0 < low < high, got {self.scale_range}")
         if not self.time_span[1] > self.time_span[0]:
             raise ValueError(f"ModelConfig.time_span must be (low, high) with high > low, got {self.time_span}")
+        if self.depth_bins < 0:
+            raise ValueError(f"ModelConfig.depth_bins must be >= 0 (0 = no depth head), got {self.depth_bins}")
+        if self.depth_bins and 8 not in self.fpn_strides:
+            raise ValueError(f"ModelConfig.depth_bins needs the stride-8 FPN level, fpn_strides is {self.fpn_strides}")
+        if not 0 <= self.depth_range[0] < self.depth_range[1]:
+            raise ValueError(f"ModelConfig.depth_range must be (low, high) with 0 <= low < high, got {self.depth_range}")
         for name in ("frame_dt", "horizon", "sigma_t_min", "max_dynamic_speed", "offset_scale",
                      "offset_time_scale", "rectify_scale"):
             if not getattr(self, name) > 0:
@@ -178,6 +187,9 @@ class TrainConfig:
     # Its sort is most of a step on the 0.4 m grid (1.7 M supervised voxels over 7 times: ~9 s of 14 on one
     # CPU thread); a uniform subset keeps the Jaccard ratios it is built on in expectation. CE uses all voxels.
     lovasz_max_voxels: int = 0
+    # Weight of the depth loss (models with a depth head, ``ModelConfig.depth_bins`` > 0): cross-entropy of the
+    # keyframe's per-pixel depth distribution against its LIDAR_TOP points projected into the cameras.
+    depth_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
@@ -185,6 +197,8 @@ class TrainConfig:
                              f"got {self.class_weights}")
         if not self.deep_supervision_weight >= 0:
             raise ValueError(f"TrainConfig.deep_supervision_weight must be >= 0, got {self.deep_supervision_weight}")
+        if not self.depth_weight >= 0:
+            raise ValueError(f"TrainConfig.depth_weight must be >= 0, got {self.depth_weight}")
         if self.lovasz_max_voxels < 0:
             raise ValueError(f"TrainConfig.lovasz_max_voxels must be >= 0 (0 = all), got {self.lovasz_max_voxels}")
 
@@ -221,13 +235,16 @@ PAPER_LIDAR = replace(PAPER, anchor_init="lidar")
 """The paper's LiDAR-initialised row (Table 1): anchors from the keyframe's LIDAR_TOP points, μ_t = 0."""
 SMALL_LIDAR = replace(SMALL, anchor_init="lidar")
 """SMALL with LiDAR-initialised anchors."""
+SMALL_DEPTH = replace(SMALL, depth_bins=60)
+"""SMALL with depth-aware sampling: a per-pixel depth distribution (1 m bins, 1-61 m; trained on the keyframe's
+LiDAR, camera-only at inference) weights every image sample by how likely its point lies on the seen surface."""
 
 PRESETS: dict[str, ModelConfig] = {
     "PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400, "GAUSSIANS_12800": GAUSSIANS_12800,
     "UNIFIED_VELOCITY": UNIFIED_VELOCITY, "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR,
-    "SMALL_LIDAR": SMALL_LIDAR,
+    "SMALL_LIDAR": SMALL_LIDAR, "SMALL_DEPTH": SMALL_DEPTH,
 }
 """Named presets, for command-line tools that pick one by name (``--preset SMALL``)."""
 
 __all__ += ["ModelConfig", "TrainConfig", "PAPER", "SMALL", "GAUSSIANS_6400", "GAUSSIANS_12800",
-            "UNIFIED_VELOCITY", "FULL_4D", "PAPER_LIDAR", "SMALL_LIDAR", "PRESETS"]
+            "UNIFIED_VELOCITY", "FULL_4D", "PAPER_LIDAR", "SMALL_LIDAR", "SMALL_DEPTH", "PRESETS"]

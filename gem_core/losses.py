@@ -33,6 +33,8 @@ __all__ = [
     "planning_mse",
     "gem_loss",
     "coarsen_labels",
+    "lidar_depth_targets",
+    "depth_cross_entropy",
 ]
 
 
@@ -43,6 +45,7 @@ class LossTerms(NamedTuple):
     ce: Tensor      # voxel cross-entropy (mean NLL over supervised voxels)
     lovasz: Tensor  # Lovász-softmax over supervised voxels
     plan: Tensor    # planning MSE, m²
+    depth: Tensor | None = None  # depth-bin cross-entropy (models with a depth head), else None
 
 
 def _check_occupancy_inputs(probs: Tensor, labels: Tensor, mask: Tensor | None) -> None:
@@ -291,3 +294,57 @@ def coarsen_labels(labels: Tensor, mask: Tensor | None, factor: int) -> tuple[Te
         mb = mask.reshape(*lead, x // f, f, y // f, f, z // f, f).permute(to_blocks)
         coarse_mask = mb.reshape(*lead, x // f, y // f, z // f, f * f * f).any(-1)
     return coarse, coarse_mask
+
+
+def lidar_depth_targets(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, image_size: tuple[int, int],
+                        stride: int, bins: int, depth_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """Depth-bin targets of one frame's cameras from a LiDAR cloud: per stride-``stride`` cell the nearest point.
+
+    Args:
+        points: [P, 3] m, the cloud in the frame's ego body (``Sample.lidar_points``: the keyframe's).
+        intrinsics: [N, 3, 3] pixels; cam_to_ego: [N, 4, 4] of that frame.
+        image_size: (H, W) pixels; stride: cell size in pixels (the depth head's, 8).
+        bins, depth_range: the uniform depth bins (``ModelConfig.depth_bins`` / ``depth_range``).
+
+    Returns:
+        (target [N, bins, H/stride, W/stride]: the nearest point's depth as two-hot weights on the two nearest
+        bin centres, has [N, H/stride, W/stride] bool: cells that a point inside ``depth_range`` projects to).
+    """
+    from gem_core.geometry import invert_transform, project_points, transform_points
+
+    n = intrinsics.shape[0]
+    h, w = image_size[0] // stride, image_size[1] // stride
+    pts_cam = transform_points(invert_transform(cam_to_ego), points[None].to(intrinsics.dtype))  # [N, P, 3]
+    uv, in_front = project_points(pts_cam, intrinsics)
+    d = pts_cam[..., 2]
+    lo, hi = depth_range
+    col = torch.floor(uv[..., 0] / stride)
+    row = torch.floor(uv[..., 1] / stride)
+    ok = in_front & (col >= 0) & (col < w) & (row >= 0) & (row < h) & (d >= lo) & (d < hi)
+    cell = (torch.arange(n, device=d.device)[:, None] * (h * w) + row.clamp(0, h - 1).long() * w
+            + col.clamp(0, w - 1).long())
+    nearest = torch.full((n * h * w,), float("inf"), dtype=d.dtype, device=d.device)
+    nearest = nearest.scatter_reduce(0, cell[ok], d[ok], reduce="amin")
+    has = torch.isfinite(nearest)
+    pos = ((nearest.clamp(lo, hi) - lo) / ((hi - lo) / bins) - 0.5).clamp(0, bins - 1)  # in bin-centre units
+    low_bin = pos.floor().long().clamp(max=bins - 1)
+    frac = pos - low_bin
+    target = torch.zeros(n * h * w, bins, dtype=d.dtype, device=d.device)
+    target.scatter_(1, low_bin[:, None], (1 - frac)[:, None])
+    target.scatter_add_(1, (low_bin + 1).clamp(max=bins - 1)[:, None], frac[:, None])
+    target = target * has[:, None]
+    return target.view(n, h, w, bins).permute(0, 3, 1, 2).contiguous(), has.view(n, h, w)
+
+
+def depth_cross_entropy(probs: Tensor, target: Tensor, has: Tensor, eps: float = 1e-6) -> Tensor:
+    """Mean over the cells with a target of −Σ_bins target · log p.
+
+    Args:
+        probs: [..., NB, H, W] predicted depth distributions; target: alike (`lidar_depth_targets`);
+        has: [..., H, W] bool.
+
+    Returns:
+        scalar; zero (still differentiable) where no cell has a target.
+    """
+    nll = -(target * torch.log(probs.clamp_min(eps))).sum(-3)
+    return (nll * has).sum() / has.sum().clamp_min(1)

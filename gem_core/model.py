@@ -196,7 +196,8 @@ class GEM(nn.Module):
         b, t, n = images.shape[:3]
         feats = self.encoder(images.reshape(b, t * n, *images.shape[3:]))
         return [FrameFeatures(tuple(lv[:, k * n:(k + 1) * n] for lv in feats.levels), feats.strides,
-                              feats.image_size) for k in range(t)]
+                              feats.image_size, None if feats.depth is None else feats.depth[:, k * n:(k + 1) * n])
+                for k in range(t)]
 
     def initial_anchors(self, batch_size: int, lidar_points: Sequence[Tensor | None] | Tensor | None) -> Tensor:
         """Anchor logits [B, Q, 4]: the learned random anchors, or (``anchor_init="lidar"``) in-grid LiDAR

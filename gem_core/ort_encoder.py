@@ -77,14 +77,16 @@ def choose_encoder_runtime(requested: str, device: torch.device | str, encoder_d
 
 
 class _EncoderGraph(nn.Module):
-    """images [1, N, 3, H, W] -> the FPN levels the sampler reads, as a tuple (what is exported)."""
+    """images [1, N, 3, H, W] -> the FPN levels the sampler reads, then the depth distribution of an encoder
+    with a depth head, as a tuple (what is exported)."""
 
     def __init__(self, encoder: ImageEncoder) -> None:
         super().__init__()
         self.encoder = encoder
 
     def forward(self, images: Tensor) -> tuple[Tensor, ...]:
-        return self.encoder(images).levels
+        feats = self.encoder(images)
+        return feats.levels + (() if feats.depth is None else (feats.depth,))
 
 
 class OnnxEncoder:
@@ -116,13 +118,15 @@ class OnnxEncoder:
         self.strides = encoder.strides
         self.image_size = tuple(image_size)
         self.tolerance = tolerance
+        self.has_depth = encoder.depth_head is not None
+        outputs = [f"level{s}" for s in self.strides] + (["depth"] if self.has_depth else [])
         example = torch.rand(self.shape, generator=torch.Generator().manual_seed(0))
         buffer = io.BytesIO()
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript-based exporter's deprecation and tracer warnings
             # The wrapper in eval mode too: the exporter restores its mode afterwards, recursively.
             torch.onnx.export(_EncoderGraph(encoder).eval(), (example,), buffer, dynamo=False, opset_version=17,
-                              input_names=["images"], output_names=[f"level{s}" for s in self.strides])
+                              input_names=["images"], output_names=outputs)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1
@@ -139,22 +143,26 @@ class OnnxEncoder:
         if tuple(images.shape) != self.shape:
             raise ValueError(f"ONNX encoder: images must be {list(self.shape)}, got {list(images.shape)}")
         x = np.ascontiguousarray(images.detach().cpu().numpy(), dtype=np.float32)
-        levels = self.session.run(None, {"images": x})
-        return FrameFeatures(tuple(torch.from_numpy(lv) for lv in levels), self.strides, self.image_size)
+        outs = [torch.from_numpy(o) for o in self.session.run(None, {"images": x})]
+        depth = outs.pop() if self.has_depth else None
+        return FrameFeatures(tuple(outs), self.strides, self.image_size, depth)
 
     @torch.inference_mode()
     def check(self, seed: int = 1) -> float:
         """Largest difference between this session's features and the PyTorch float32 encoder's, on an input
-        unlike the export's, relative to the largest feature magnitude.
+        unlike the export's, relative to the largest feature magnitude (the depth distribution's, a probability,
+        absolute).
 
         Raises:
             ValueError: it exceeds ``tolerance``.
         """
         images = torch.rand(self.shape, generator=torch.Generator().manual_seed(seed))
-        reference = self.encoder(images).levels
-        got = self.encode(images).levels
+        ref_feats, got_feats = self.encoder(images), self.encode(images)
+        reference, got = ref_feats.levels, got_feats.levels
         scale = max(r.abs().max().item() for r in reference) or 1.0
         diff = max((r - g).abs().max().item() for r, g in zip(reference, got)) / scale
+        if ref_feats.depth is not None:
+            diff = max(diff, (ref_feats.depth - got_feats.depth).abs().max().item())
         if not diff <= self.tolerance:
             raise ValueError(f"the ONNX Runtime encoder differs from PyTorch's by {diff:.3g} of the largest "
                              f"feature (> {self.tolerance:g}): use encoder_runtime 'torch'")

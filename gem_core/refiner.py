@@ -10,7 +10,11 @@ One `RefinerBlock` updates the Gaussian features f_G [B, Q, D] and anchors (μ_s
     into frame k's cameras (``cam_to_ego`` of that frame) and bilinearly sampled from the FPN levels
     (invalid projections masked, cameras averaged, levels weighted per point); the P·T samples are then
     mixed SparseBEV-style (`AdaptiveMixing`). With zero offsets a Gaussian is sampled exactly where the
-    splat renders it at each history frame's time, so sampling and rendering agree by construction;
+    splat renders it at each history frame's time, so sampling and rendering agree by construction.
+    With a depth head (``ModelConfig.depth_bins`` > 0) each camera's sample is weighted by `depth_gate`, the
+    probability that the point lies at the depth its pixel sees (the encoder's per-pixel depth distribution,
+    trained on LiDAR): a point in front of or behind the seen surface reads little, so a Gaussian on a camera
+    ray is told from the one at the surface; the points' mean gates also enter the evidence directly;
 (b) global interaction through M learnable latents f_B (induced attention, Set-Transformer ISAB):
     f_Z = MAB(f_B, f_G), f̃_G = MAB(f_G, f_Z), MAB = MHA + residual + LayerNorm + FFN;
 (c) residual anchor rectification (Δμ_s, Δμ_t) = MLP(f̃_G), applied in normalised logit space so that
@@ -63,7 +67,7 @@ def _pixel_to_grid(uv: Tensor, image_size: tuple[int, int]) -> Tensor:
 
 
 def project_to_frame(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, ego_to_current: Tensor | None,
-                     image_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+                     image_size: tuple[int, int], with_depth: bool = False) -> tuple[Tensor, ...]:
     """Project points into the N cameras of one history frame.
 
     Args:
@@ -74,9 +78,11 @@ def project_to_frame(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, ego
         cam_to_ego: [B, N, 4, 4] camera -> ego of this frame.
         ego_to_current: [B, 4, 4] ego of this frame -> current ego, or None (see ``points``).
         image_size: (H, W) pixels.
+        with_depth: also return each point's depth along every camera's optical axis.
 
     Returns:
-        (grid [B, N, S, 2] in [-1, 1] for grid_sample, valid [B, N, S] bool: in front and inside the image).
+        (grid [B, N, S, 2] in [-1, 1] for grid_sample, valid [B, N, S] bool: in front and inside the image),
+        and with ``with_depth`` depth [B, N, S] m (the camera-frame z).
     """
     cam_from_ego = invert_transform(cam_to_ego)  # [B, N, 4, 4]
     if ego_to_current is not None:
@@ -89,10 +95,36 @@ def project_to_frame(points: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, ego
     valid = in_front & inside
     # Keep invalid coordinates finite and far outside so they cannot leak through bilinear taps.
     grid = torch.where(valid[..., None], grid, torch.full_like(grid, -2.0))
+    if with_depth:
+        return grid, valid, pts_cam[..., 2]
     return grid, valid
 
 
-def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, level_weights: Tensor) -> Tensor:
+def depth_gate(depth_probs: Tensor, grid: Tensor, depth: Tensor, depth_range: tuple[float, float]) -> Tensor:
+    """How likely each projected point lies on the surface its pixel sees: min(1, 2·p), p the probability
+    mass of the pixel's depth distribution at the point's depth (bilinear in the image, linear across bins).
+
+    Args:
+        depth_probs: [B, N, NB, H, W] per-pixel depth distributions (`FrameFeatures.depth`), uniform bins over
+            ``depth_range``.
+        grid: [B, N, S, 2] grid_sample coordinates of the points (`project_to_frame`).
+        depth: [B, N, S] m, the points' camera depths.
+
+    Returns:
+        [B, N, S] in [0, 1]; zero outside the image and outside ``depth_range``.
+    """
+    b, n, nb, h, w = depth_probs.shape
+    s = grid.shape[2]
+    lo, hi = depth_range
+    z = (depth - lo) * (2.0 / (hi - lo)) - 1.0
+    coords = torch.cat([grid, z[..., None]], dim=-1).reshape(b * n, s, 1, 1, 3)
+    p = F.grid_sample(depth_probs.reshape(b * n, 1, nb, h, w), coords, mode="bilinear", padding_mode="zeros",
+                      align_corners=False).view(b, n, s)
+    return (2.0 * p).clamp(max=1.0)
+
+
+def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, level_weights: Tensor,
+                          gate: Tensor | None = None) -> Tensor:
     """Bilinear samples of the FPN levels, averaged over the cameras that see each point, levels weighted.
 
     Without autograd (inference) the samples are taken only where a camera sees the point
@@ -104,16 +136,19 @@ def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, 
         grid: [B, N, S, 2] grid_sample coordinates.
         valid: [B, N, S] bool.
         level_weights: [B, S, L] per point (e.g. a softmax over the L levels).
+        gate: optional [B, N, S] factor on each camera's sample (`depth_gate`).
 
     Returns:
-        [B, C, S] (channels first) Σ_l w_l · mean over valid cameras of the bilinear sample; zero where no
-        camera sees the point.
+        [B, C, S] (channels first) Σ_l w_l · mean over valid cameras of the (gated) bilinear sample; zero where
+        no camera sees the point.
     """
     if not torch.is_grad_enabled():
-        return sample_visible_features(features, grid, valid, level_weights)
+        return sample_visible_features(features, grid, valid, level_weights, gate)
     b, n, s, _ = grid.shape
     mask = valid.to(grid.dtype)  # [B, N, S]
     camera_weight = mask / mask.sum(1, keepdim=True).clamp_min(1.0)  # [B, N, S]
+    if gate is not None:
+        camera_weight = camera_weight * gate
     g = grid.reshape(b * n, s, 1, 2)
     out: Tensor | None = None
     for li, level in enumerate(features.levels):
@@ -127,7 +162,8 @@ def sample_image_features(features: FrameFeatures, grid: Tensor, valid: Tensor, 
     return out
 
 
-def sample_visible_features(features: FrameFeatures, grid: Tensor, valid: Tensor, level_weights: Tensor) -> Tensor:
+def sample_visible_features(features: FrameFeatures, grid: Tensor, valid: Tensor, level_weights: Tensor,
+                            gate: Tensor | None = None) -> Tensor:
     """`sample_image_features` sampling only the (camera, point) pairs where the camera sees the point.
 
     The B·N camera images of a level are stacked into one tall image, each followed by one zero row (so that a
@@ -143,6 +179,8 @@ def sample_visible_features(features: FrameFeatures, grid: Tensor, valid: Tensor
     point = torch.div(image, n, rounding_mode="floor") * s + pair % s               # [V] b·S + point
     g = grid.reshape(-1, 2).index_select(0, pair)                                   # [V, 2]
     w_cam = camera_weight.index_select(0, pair)                                     # [V]
+    if gate is not None:
+        w_cam = w_cam * gate.reshape(-1).index_select(0, pair)
     w_level = level_weights.reshape(b * s, -1).index_select(0, point)                # [V, L]
     total: Tensor | None = None                                                     # [C, V] over the levels
     for li, level in enumerate(features.levels):
@@ -164,7 +202,7 @@ def sample_visible_features(features: FrameFeatures, grid: Tensor, valid: Tensor
 
 
 def sample_image_features_reference(features: FrameFeatures, grid: Tensor, valid: Tensor,
-                                    level_weights: Tensor) -> Tensor:
+                                    level_weights: Tensor, gate: Tensor | None = None) -> Tensor:
     """Slow reference of `sample_image_features`: explicit loops and hand-written bilinear taps."""
     b, n, s, _ = grid.shape
     out = torch.zeros(b, features.levels[0].shape[2], s, dtype=grid.dtype, device=grid.device)
@@ -183,6 +221,8 @@ def sample_image_features_reference(features: FrameFeatures, grid: Tensor, valid
                     x0, y0 = math.floor(x), math.floor(y)
                     for xi, yi in ((x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)):
                         wgt = (1 - abs(x - xi)) * (1 - abs(y - yi))
+                        if gate is not None:
+                            wgt = wgt * float(gate[bi, ni, si])
                         if 0 <= xi < wl and 0 <= yi < hl:
                             acc = acc + wgt * level[bi, ni, :, yi, xi]
                 out[bi, :, si] += level_weights[bi, si, li] * acc / max(cnt, 1)
@@ -246,6 +286,14 @@ class SpatioTemporalSampler(nn.Module):
             [cfg.offset_scale] * 3 + [cfg.offset_time_scale]), persistent=False)
         self.mixing = AdaptiveMixing(cfg.embed_dim, cfg.fpn_channels, cfg.num_points * cfg.num_history,
                                      cfg.mixing_out_points, cfg.mixing_groups)
+        # Depth-aware sampling: each camera's sample is weighted by `depth_gate`, and the points' mean gates
+        # (how much seen surface each of the T·P points found) enter the evidence through a zero-initialised map.
+        self.depth_range = tuple(cfg.depth_range)
+        self.gate_proj = None
+        if cfg.depth_bins:
+            self.gate_proj = nn.Linear(cfg.num_points * cfg.num_history, cfg.embed_dim)
+            nn.init.zeros_(self.gate_proj.weight)
+            nn.init.zeros_(self.gate_proj.bias)
         nn.init.uniform_(self.offsets.weight, -0.01, 0.01)
         nn.init.uniform_(self.offsets.bias, -1.0, 1.0)
         nn.init.zeros_(self.level_weights.weight)
@@ -296,24 +344,39 @@ class SpatioTemporalSampler(nn.Module):
         p = self.num_points
         points, times = self.sampling_points(query, means, t_anchor)
         lw = torch.softmax(self.level_weights(query).reshape(b, q * p, self.num_levels), dim=-1)
-        per_frame = []
+        gated = self.gate_proj is not None
+        per_frame, gates = [], []
         for k, feats in enumerate(features):
+            if gated and feats.depth is None:
+                raise ValueError(f"this model samples with depth (depth_bins > 0) but features[{k}] has no depth")
+
             def sample_frame(points: Tensor, times: Tensor, velocity: Tensor, lw: Tensor,
-                             k: int = k, feats: FrameFeatures = feats) -> Tensor:
+                             k: int = k, feats: FrameFeatures = feats) -> tuple[Tensor, Tensor | None]:
                 moved = self.points_at_frame(points, times, velocity, frame_times[:, k])  # ego frame at t_k
-                grid, valid = project_to_frame(moved.reshape(b, q * p, 3), intrinsics[:, k], cam_to_ego[:, k],
-                                               None, feats.image_size)
-                return sample_image_features(feats, grid, valid, lw)          # [B, C, Q·P]
+                proj = project_to_frame(moved.reshape(b, q * p, 3), intrinsics[:, k], cam_to_ego[:, k],
+                                        None, feats.image_size, with_depth=gated)
+                grid, valid = proj[0], proj[1]
+                if not gated:
+                    return sample_image_features(feats, grid, valid, lw), None      # [B, C, Q·P]
+                gate = depth_gate(feats.depth, grid, proj[2], self.depth_range) * valid
+                seen = gate.sum(1) / valid.sum(1).clamp_min(1)                      # [B, Q·P] mean gate
+                return sample_image_features(feats, grid, valid, lw, gate), seen
 
             if self.checkpointing and torch.is_grad_enabled():
                 # Recompute the [B, N, C, Q·P] per-camera samples in backward instead of storing them.
-                per_frame.append(checkpoint(sample_frame, points, times, velocity, lw, use_reentrant=False))
+                sampled, seen = checkpoint(sample_frame, points, times, velocity, lw, use_reentrant=False)
             else:
-                per_frame.append(sample_frame(points, times, velocity, lw))
+                sampled, seen = sample_frame(points, times, velocity, lw)
+            per_frame.append(sampled)
+            gates.append(seen)
         c = per_frame[0].shape[1]
         stacked = torch.stack(per_frame, dim=2).view(b, c, len(features), q, p)
         stacked = stacked.permute(0, 3, 2, 4, 1).reshape(b, q, len(features) * p, c)  # [B, Q, T·P, C]
-        return self.mixing(query, stacked)
+        evidence = self.mixing(query, stacked)
+        if gated:
+            seen = torch.stack(gates, dim=1).view(b, len(features), q, p).permute(0, 2, 1, 3)  # [B, Q, T, P]
+            evidence = evidence + self.gate_proj(seen.reshape(b, q, len(features) * p))
+        return evidence
 
 
 class MultiheadAttentionBlock(nn.Module):
@@ -388,7 +451,8 @@ class RefinerBlock(nn.Module):
 
 
 __all__ = [
-    "anchor_bounds", "anchors_from_logits", "logits_from_anchors", "project_to_frame", "sample_image_features",
+    "anchor_bounds", "anchors_from_logits", "logits_from_anchors", "project_to_frame", "depth_gate",
+    "sample_image_features",
     "sample_visible_features",
     "sample_image_features_reference", "AdaptiveMixing", "SpatioTemporalSampler", "MultiheadAttentionBlock",
     "InducedAttention", "RefinerBlock",

@@ -37,18 +37,18 @@ _GEOMETRY_FIELDS = ("intrinsics", "cam_to_ego", "ego_to_current", "frame_times",
 
 
 class _EncodeGraph(nn.Module):
-    """images [B, N, 3, H, W] -> the FPN levels used by the sampler, as a tuple."""
+    """images [B, N, 3, H, W] -> `FrameFeatures.tensors` (the FPN levels the sampler uses, the depth distribution)."""
 
     def __init__(self, model: GEM) -> None:
         super().__init__()
         self.model = model
 
     def forward(self, images: Tensor) -> tuple[Tensor, ...]:
-        return self.model.encode(images).levels
+        return self.model.encode(images).tensors()
 
 
 class _RefineGraph(nn.Module):
-    """Geometry tensors + T frames' flattened feature levels -> the world's fields + waypoints, as a tuple."""
+    """Geometry tensors + T frames' flattened `FrameFeatures.tensors` -> the world's fields + waypoints, as a tuple."""
 
     def __init__(self, model: GEM, strides: tuple[int, ...], image_size: tuple[int, int]) -> None:
         super().__init__()
@@ -59,9 +59,10 @@ class _RefineGraph(nn.Module):
 
     def forward(self, intrinsics: Tensor, cam_to_ego: Tensor, ego_to_current: Tensor, frame_times: Tensor,
                 ego_state: Tensor, ego_history: Tensor, *levels: Tensor) -> tuple[Tensor, ...]:
-        n_levels = len(self.strides)
+        depth = bool(self.model.cfg.depth_bins)
+        per = len(self.strides) + int(depth)
         b, t, n = intrinsics.shape[:3]
-        features = [FrameFeatures(tuple(levels[k * n_levels:(k + 1) * n_levels]), self.strides, self.image_size)
+        features = [FrameFeatures.from_tensors(levels[k * per:(k + 1) * per], self.strides, self.image_size, depth)
                     for k in range(t)]
         h, w = self.image_size
         inp = GEMInput(images=intrinsics.new_zeros(1, 1, 1, 1, 1, 1).expand(b, t, n, 3, h, w),
@@ -112,7 +113,7 @@ class TracedStreamer:
         self.check()
 
     def _refine_args(self, inp: GEMInput, features: list[FrameFeatures]) -> tuple[Tensor, ...]:
-        return tuple(getattr(inp, name) for name in _GEOMETRY_FIELDS) + tuple(lv for ff in features for lv in ff.levels)
+        return tuple(getattr(inp, name) for name in _GEOMETRY_FIELDS) + tuple(x for ff in features for x in ff.tensors())
 
     @torch.inference_mode()
     def encode(self, images: Tensor) -> FrameFeatures:
@@ -122,7 +123,7 @@ class TracedStreamer:
         expected = (1, self.cfg.num_cameras, 3, *self.cfg.image_size)
         if tuple(images.shape) != expected:
             raise ValueError(f"traced encoder: images must be {list(expected)}, got {list(images.shape)}")
-        return FrameFeatures(tuple(self._encode(images)), self.strides, self.image_size)
+        return FrameFeatures.from_tensors(self._encode(images), self.strides, self.image_size, bool(self.cfg.depth_bins))
 
     @torch.inference_mode()
     def forward(self, inp: GEMInput, features: list[FrameFeatures]) -> tuple[GaussianWorld | FullGaussianWorld, Tensor]:
@@ -155,7 +156,7 @@ class TracedStreamer:
         if self._encode is not None:
             traced_feats = [self.encode(inp.images[:, k]) for k in range(self.cfg.num_history)]
             diff = max((a - b).abs().max().item() for fe, ft in zip(eager_feats, traced_feats)
-                       for a, b in zip(fe.levels, ft.levels))
+                       for a, b in zip(fe.tensors(), ft.tensors()))
         eager = self.model(inp, features=eager_feats)
         world, waypoints = self.forward(inp, eager_feats)
         for name in self._world_fields:

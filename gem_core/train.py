@@ -250,7 +250,31 @@ def compute_loss(model: nn.Module, batch, train_cfg: TrainConfig, model_grid: Gr
         no_plan = dataclasses.replace(train_cfg, plan_weight=0.0)
         extra = sum(gem_loss(p, labels, mask, None, None, no_plan).total for p in probs_all[:-1])
         terms = terms._replace(total=terms.total + train_cfg.deep_supervision_weight * extra)
+    depth = keyframe_depth_loss(model, batch, out)
+    if depth is not None:
+        terms = terms._replace(total=terms.total + train_cfg.depth_weight * depth, depth=depth)
     return terms, probs_all[-1], labels
+
+
+def keyframe_depth_loss(model: nn.Module, batch, out) -> torch.Tensor | None:
+    """Depth-bin cross-entropy of the keyframe's cameras against its LiDAR points (`lidar_depth_targets`).
+
+    None for a model without a depth head; zero for a batch without LiDAR clouds (nothing to supervise).
+    """
+    from gem_core.losses import depth_cross_entropy, lidar_depth_targets
+
+    cfg = (model.module if hasattr(model, "module") else model).cfg
+    probs = out.frame_features[-1].depth
+    if not cfg.depth_bins or probs is None:
+        return None
+    losses = []
+    for b, cloud in enumerate(batch.lidar_points):
+        if cloud is None or cloud.shape[0] == 0:
+            continue
+        target, has = lidar_depth_targets(cloud, batch.intrinsics[b, -1], batch.cam_to_ego[b, -1],
+                                          out.frame_features[-1].image_size, 8, cfg.depth_bins, cfg.depth_range)
+        losses.append(depth_cross_entropy(probs[b], target, has))
+    return torch.stack(losses).mean() if losses else probs.sum() * 0.0
 
 
 def warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -274,7 +298,7 @@ def build_dataset(options: RunOptions, model_cfg: ModelConfig) -> Dataset:
         num_history=model_cfg.num_history,
         num_future=model_cfg.num_waypoints,
         cameras=CAMERA_CHANNELS[: model_cfg.num_cameras],
-        load_lidar=model_cfg.anchor_init == "lidar",
+        load_lidar=model_cfg.anchor_init == "lidar" or model_cfg.depth_bins > 0,
         grid=options.label_grid,
     )
     dataset = OccDataset(options.data, version=options.version, split=options.split, config=ds_cfg,
@@ -291,7 +315,8 @@ def _log_steps(records: list[dict[str, float]], seconds: list[float], step: int,
     def med(values: list[float]) -> float:
         return float(np.median(values))
 
-    terms = " ".join(f"{k}={med([r[k] for r in records]):.4f}" for k in ("total", "ce", "lovasz", "plan"))
+    keys = ("total", "ce", "lovasz", "plan") + (("depth",) if "depth" in records[-1] else ())
+    terms = " ".join(f"{k}={med([r[k] for r in records if k in r]):.4f}" for k in keys)
     print(f"gem-train: step {step}/{total} {terms} lr={records[-1]['lr']:.3g} {med(seconds):.2f} s/step "
           f"(medians of {len(records)} steps)", file=sys.stderr, flush=True)
 
@@ -493,6 +518,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
             record = {"step": step, "total": float(terms.total.detach()), "ce": float(terms.ce.detach()),
                       "lovasz": float(terms.lovasz.detach()), "plan": float(terms.plan.detach()),
                       "lr": scheduler.get_last_lr()[0]}
+            if terms.depth is not None:
+                record["depth"] = float(terms.depth.detach())
             history.append(record)
             step_seconds.append(max(time.perf_counter() - t0, 1e-9))
             if rank == 0 and options.log_every and step % options.log_every == 0:
@@ -561,6 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lovasz-max-voxels", type=int, metavar="N",
                    help="Lovász on a uniform random subset of at most N supervised voxels per step "
                         "(TrainConfig.lovasz_max_voxels; 0 = all): its sort dominates a step on the 0.4 m grid")
+    p.add_argument("--depth-weight", type=float, metavar="W",
+                   help="weight of the LiDAR depth loss of a model with a depth head (TrainConfig.depth_weight)")
     p.add_argument("--deep-supervision", action="store_true",
                    help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",
@@ -620,6 +649,8 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         train_over["supervise_present"] = False
     if getattr(args, "lovasz_max_voxels", None) is not None:
         train_over["lovasz_max_voxels"] = args.lovasz_max_voxels
+    if getattr(args, "depth_weight", None) is not None:
+        train_over["depth_weight"] = args.depth_weight
     if getattr(args, "deep_supervision", False):
         train_over["deep_supervision"] = True
     if args.class_weights and args.class_weights != "balanced":

@@ -7,7 +7,7 @@ from dataclasses import fields, replace
 import pytest
 
 from gem_core.config import (FULL_4D, GAUSSIANS_6400, GAUSSIANS_12800, OCC3D_GRID, PAPER, PAPER_LIDAR, PRESETS, SMALL,
-                             SMALL_LIDAR,
+                             SMALL_DEPTH, SMALL_LIDAR,
                              UNIFIED_VELOCITY, GridConfig, ModelConfig, TrainConfig)
 
 PAPER_TABLE = {
@@ -19,6 +19,7 @@ PAPER_TABLE = {
     "mixing_groups": 8, "mixing_out_points": 16, "ffn_dim": 512, "rectify_scale": 1.0,
     "time_span": (-2.0, 3.0), "sampler_checkpointing": True, "scale_range": (0.05, 2.0), "sigma_t_min": 0.05, "max_dynamic_speed": 30.0,
     "ego_hidden_dim": 256,
+    "depth_bins": 0, "depth_range": (1.0, 61.0),  # no depth head: the paper's sampler
 }
 
 # Each other preset as its differences from PAPER.
@@ -34,6 +35,7 @@ DIFFERENCES = {
     "UNIFIED_VELOCITY": {"velocity_mode": "unified"},
     "FULL_4D": {"covariance": "full4d"},
 }
+DIFFERENCES["SMALL_DEPTH"] = {**DIFFERENCES["SMALL"], "depth_bins": 60}
 
 TRAIN_TABLE = {
     "lr": 2e-4, "weight_decay": 0.01, "epochs": 20, "batch_size": 1, "warmup_iters": 500, "grad_clip": 35.0,
@@ -42,6 +44,7 @@ TRAIN_TABLE = {
     "supervise_present": True,  # the paper supervises every training timestamp, t = 0 included
     "deep_supervision": False, "deep_supervision_weight": 1.0,
     "lovasz_max_voxels": 0,  # Lovász on every supervised voxel (gem-train --lovasz-max-voxels subsamples)
+    "depth_weight": 1.0,  # only for models with a depth head
 }
 
 
@@ -65,7 +68,8 @@ def test_preset_differs_from_paper_exactly_as_listed(name: str) -> None:
 def test_presets_registry_is_complete() -> None:
     assert PRESETS == {"PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400,
                        "GAUSSIANS_12800": GAUSSIANS_12800, "UNIFIED_VELOCITY": UNIFIED_VELOCITY,
-                       "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR, "SMALL_LIDAR": SMALL_LIDAR}
+                       "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR, "SMALL_LIDAR": SMALL_LIDAR,
+                       "SMALL_DEPTH": SMALL_DEPTH}
 
 
 def test_train_config_defaults() -> None:
@@ -83,6 +87,8 @@ def test_grid_is_occ3d() -> None:
     ({"scale_range": (2.0, 1.0)}, "scale_range"), ({"num_points": 0}, "num_points"),
     ({"mixing_groups": 3}, "mixing_groups"), ({"sigma_t_min": 0.0}, "sigma_t_min"),
     ({"image_size": (16, 704)}, "image_size"), ({"time_span": (1.0, -1.0)}, "time_span"),
+    ({"depth_bins": -1}, "depth_bins"), ({"depth_bins": 8, "fpn_strides": (16, 32)}, "depth_bins"),
+    ({"depth_range": (5.0, 1.0)}, "depth_range"),
 ])
 def test_bad_values_are_refused_with_the_field_name(change: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
