@@ -77,16 +77,15 @@ def choose_encoder_runtime(requested: str, device: torch.device | str, encoder_d
 
 
 class _EncoderGraph(nn.Module):
-    """images [1, N, 3, H, W] -> the FPN levels the sampler reads, then the depth distribution of an encoder
-    with a depth head, as a tuple (what is exported)."""
+    """images [1, N, 3, H, W] -> `FrameFeatures.tensors` (the FPN levels the sampler reads, then the depth
+    distribution of an encoder with a depth head): what is exported."""
 
     def __init__(self, encoder: ImageEncoder) -> None:
         super().__init__()
         self.encoder = encoder
 
     def forward(self, images: Tensor) -> tuple[Tensor, ...]:
-        feats = self.encoder(images)
-        return feats.levels + (() if feats.depth is None else (feats.depth,))
+        return self.encoder(images).tensors()
 
 
 class OnnxEncoder:
@@ -144,8 +143,7 @@ class OnnxEncoder:
             raise ValueError(f"ONNX encoder: images must be {list(self.shape)}, got {list(images.shape)}")
         x = np.ascontiguousarray(images.detach().cpu().numpy(), dtype=np.float32)
         outs = [torch.from_numpy(o) for o in self.session.run(None, {"images": x})]
-        depth = outs.pop() if self.has_depth else None
-        return FrameFeatures(tuple(outs), self.strides, self.image_size, depth)
+        return FrameFeatures.from_tensors(outs, self.strides, self.image_size, self.has_depth)
 
     @torch.inference_mode()
     def check(self, seed: int = 1) -> float:
