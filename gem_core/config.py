@@ -190,6 +190,10 @@ class TrainConfig:
     # Weight of the depth loss (models with a depth head, ``ModelConfig.depth_bins`` > 0): cross-entropy of the
     # keyframe's per-pixel depth distribution against its LIDAR_TOP points projected into the cameras.
     depth_weight: float = 1.0
+    # Leash on the opacity/scale heads' sigmoid pre-activations of the last block: weight times
+    # mean relu(|z| - margin)² (GaussianHeads.saturation_penalty); 0 = off (every model up to stage 5).
+    saturation_weight: float = 0.0
+    saturation_margin: float = 4.0
 
     def __post_init__(self) -> None:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
@@ -199,6 +203,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.deep_supervision_weight must be >= 0, got {self.deep_supervision_weight}")
         if not self.depth_weight >= 0:
             raise ValueError(f"TrainConfig.depth_weight must be >= 0, got {self.depth_weight}")
+        if not self.saturation_weight >= 0 or not self.saturation_margin > 0:
+            raise ValueError(f"TrainConfig.saturation_weight must be >= 0 and saturation_margin > 0, got "
+                             f"{self.saturation_weight} / {self.saturation_margin}")
         if self.lovasz_max_voxels < 0:
             raise ValueError(f"TrainConfig.lovasz_max_voxels must be >= 0 (0 = all), got {self.lovasz_max_voxels}")
 

@@ -199,6 +199,19 @@ class GaussianHeads(nn.Module):
             self.velocity.bias.zero_()
             self.sigma_t.bias.fill_(math.log(math.expm1(1.0)))  # σ_t ≈ 1 s + min
 
+    def saturation_penalty(self, f: Tensor, margin: float) -> Tensor:
+        """Mean of relu(|z| - margin)² over the opacity and scale pre-activations z of features f [B, Q, D].
+
+        Both heads are sigmoids onto a bounded range, and a sigmoid's gradient vanishes deep in
+        saturation (sigmoid'(7) ≈ 1e-3): Gaussians that most of the scene pushes against a bound
+        (the ground wants scales beyond ``scale_range``'s top) drag the shared head's pre-activations
+        for every Gaussian there, and a car Gaussian then sits at the 2 m cap with almost no gradient
+        to shrink it. Added to the loss (`TrainConfig.saturation_weight`), this keeps every
+        pre-activation within ``margin`` (sigmoid(4) = 0.982) where the data still moves it.
+        """
+        z = torch.cat([self.opacity(f), self.scale(f)], dim=-1)
+        return F.relu(z.abs() - margin).square().mean()
+
     def forward(self, f: Tensor) -> GaussianAttributes:
         """f: [B, Q, D] -> `GaussianAttributes`."""
         scales = self.scale_low + (self.scale_high - self.scale_low) * torch.sigmoid(self.scale(f))

@@ -46,6 +46,7 @@ class LossTerms(NamedTuple):
     lovasz: Tensor  # Lovász-softmax over supervised voxels
     plan: Tensor    # planning MSE, m²
     depth: Tensor | None = None  # depth-bin cross-entropy (models with a depth head), else None
+    saturation: Tensor | None = None  # head pre-activation leash (TrainConfig.saturation_weight > 0), else None
 
 
 def _check_occupancy_inputs(probs: Tensor, labels: Tensor, mask: Tensor | None) -> None:

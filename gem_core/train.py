@@ -253,6 +253,10 @@ def compute_loss(model: nn.Module, batch, train_cfg: TrainConfig, model_grid: Gr
     depth = keyframe_depth_loss(model, batch, out)
     if depth is not None:
         terms = terms._replace(total=terms.total + train_cfg.depth_weight * depth, depth=depth)
+    if train_cfg.saturation_weight > 0:
+        core = model.module if hasattr(model, "module") else model
+        leash = core.heads.saturation_penalty(out.gaussian_features, train_cfg.saturation_margin)
+        terms = terms._replace(total=terms.total + train_cfg.saturation_weight * leash, saturation=leash)
     return terms, probs_all[-1], labels
 
 
@@ -315,7 +319,7 @@ def _log_steps(records: list[dict[str, float]], seconds: list[float], step: int,
     def med(values: list[float]) -> float:
         return float(np.median(values))
 
-    keys = ("total", "ce", "lovasz", "plan") + (("depth",) if "depth" in records[-1] else ())
+    keys = ("total", "ce", "lovasz", "plan") + tuple(k for k in ("depth", "saturation") if k in records[-1])
     terms = " ".join(f"{k}={med([r[k] for r in records if k in r]):.4f}" for k in keys)
     print(f"gem-train: step {step}/{total} {terms} lr={records[-1]['lr']:.3g} {med(seconds):.2f} s/step "
           f"(medians of {len(records)} steps)", file=sys.stderr, flush=True)
@@ -520,6 +524,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
                       "lr": scheduler.get_last_lr()[0]}
             if terms.depth is not None:
                 record["depth"] = float(terms.depth.detach())
+            if terms.saturation is not None:
+                record["saturation"] = float(terms.saturation.detach())
             history.append(record)
             step_seconds.append(max(time.perf_counter() - t0, 1e-9))
             if rank == 0 and options.log_every and step % options.log_every == 0:
@@ -590,6 +596,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(TrainConfig.lovasz_max_voxels; 0 = all): its sort dominates a step on the 0.4 m grid")
     p.add_argument("--depth-weight", type=float, metavar="W",
                    help="weight of the LiDAR depth loss of a model with a depth head (TrainConfig.depth_weight)")
+    p.add_argument("--saturation-weight", type=float, metavar="W",
+                   help="weight of the leash on the opacity/scale heads' sigmoid pre-activations "
+                        "(TrainConfig.saturation_weight, 0 = off): keeps them where their gradient has not vanished")
+    p.add_argument("--saturation-margin", type=float, metavar="Z",
+                   help="pre-activation magnitude the leash allows for free (TrainConfig.saturation_margin, 4)")
     p.add_argument("--deep-supervision", action="store_true",
                    help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",
@@ -651,6 +662,9 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         train_over["lovasz_max_voxels"] = args.lovasz_max_voxels
     if getattr(args, "depth_weight", None) is not None:
         train_over["depth_weight"] = args.depth_weight
+    for field_name in ("saturation_weight", "saturation_margin"):
+        if getattr(args, field_name, None) is not None:
+            train_over[field_name] = getattr(args, field_name)
     if getattr(args, "deep_supervision", False):
         train_over["deep_supervision"] = True
     if args.class_weights and args.class_weights != "balanced":

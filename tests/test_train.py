@@ -257,3 +257,47 @@ def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch, capsys):
         assert f"gem-train: step {step}/2 total=" in log and " s/step (medians of 1 steps)" in log, log
     ck = load_checkpoint(out / "final.pt")
     assert ck.step == 2 and ck.model_config.num_gaussians == 64 and not any(k.startswith("module.") for k in ck.model_state)
+
+
+def test_the_saturation_leash_restores_the_gradient_of_a_saturated_head():
+    """GaussianHeads.saturation_penalty: mean relu(|z| - margin)² over the opacity and scale pre-activations;
+    where a sigmoid head is saturated (z = 10: gradient ~1e-4) the leash's gradient pulls z back inside the margin."""
+    from gem_core.heads import GaussianHeads
+
+    heads = GaussianHeads(SMALL)
+    with torch.no_grad():
+        heads.opacity.weight.zero_()
+        heads.scale.weight.zero_()
+        heads.opacity.bias.fill_(-3.0)                          # inside the margin: free
+        heads.scale.bias.copy_(torch.tensor([10.0, 0.0, -6.0]))  # 6 and 2 beyond it
+    f = torch.zeros(1, 5, SMALL.embed_dim)
+    penalty = heads.saturation_penalty(f, margin=4.0)
+    assert penalty.item() == pytest.approx((36.0 + 4.0) / 4)     # mean over [opacity, 3 scales] of 5 Gaussians
+    penalty.backward()
+    torch.testing.assert_close(heads.scale.bias.grad, torch.tensor([3.0, 0.0, -1.0]))   # 2·(|z|-m)·sign(z) / 4, x 5/5
+    assert float(heads.opacity.bias.grad.abs()) == 0.0
+    # The data path alone barely moves the saturated scale: d scale / d z at z = 10 is (2 - 0.05)·sigmoid'(10).
+    heads.zero_grad()
+    heads(f).scales[..., 0].sum().backward()
+    assert 0 < float(heads.scale.bias.grad[0]) < 5e-4 * 5
+    assert heads.saturation_penalty(torch.zeros(1, 5, SMALL.embed_dim), margin=11.0).item() == 0.0
+
+
+def test_the_saturation_leash_enters_the_training_loss(synth_root, tmp_path):
+    """--saturation-weight W: the loss adds W x the leash of the last block's heads, and the history records it."""
+    from gem_core.train import build_dataset, train
+
+    args = build_parser().parse_args(["--data", "x", "--saturation-weight", "0.5", "--saturation-margin", "3"])
+    tc = configs_from_args(args)[1]
+    assert (tc.saturation_weight, tc.saturation_margin) == (0.5, 3.0)
+    assert TrainConfig().saturation_weight == 0.0   # off unless asked for
+    with pytest.raises(ValueError, match="saturation"):
+        TrainConfig(saturation_weight=-1.0)
+    cfg = replace(OVERFIT, num_gaussians=256)
+    options = _options(synth_root, tmp_path / "leash", max_steps=2, samples=1)
+    result = train(cfg, TrainConfig(lr=1e-3, warmup_iters=1, seed=0, saturation_weight=0.5, saturation_margin=0.5),
+                   options, dataset=build_dataset(options, cfg))
+    for r in result.history:
+        assert r["saturation"] > 0   # the fresh scale head starts at z ≈ -1.5, beyond a 0.5 margin
+        expected = 6.0 * r["ce"] + r["lovasz"] + r["plan"] + 0.5 * r["saturation"]
+        assert r["total"] == pytest.approx(expected, rel=1e-4)
