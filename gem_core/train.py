@@ -271,12 +271,14 @@ def keyframe_depth_loss(model: nn.Module, batch, out) -> torch.Tensor | None:
     probs = out.frame_features[-1].depth
     if not cfg.depth_bins or probs is None:
         return None
+    image_size = out.frame_features[-1].image_size
+    stride = image_size[0] // probs.shape[-2]   # the level the depth head predicts on (stride 8)
     losses = []
     for b, cloud in enumerate(batch.lidar_points):
         if cloud is None or cloud.shape[0] == 0:
             continue
         target, has = lidar_depth_targets(cloud, batch.intrinsics[b, -1], batch.cam_to_ego[b, -1],
-                                          out.frame_features[-1].image_size, 8, cfg.depth_bins, cfg.depth_range)
+                                          image_size, stride, cfg.depth_bins, cfg.depth_range)
         losses.append(depth_cross_entropy(probs[b], target, has))
     return torch.stack(losses).mean() if losses else probs.sum() * 0.0
 
