@@ -203,11 +203,12 @@ class GaussianHeads(nn.Module):
         """Mean of relu(|z| - margin)² over the opacity and scale pre-activations z of features f [B, Q, D].
 
         Both heads are sigmoids onto a bounded range, and a sigmoid's gradient vanishes deep in
-        saturation (sigmoid'(7) ≈ 1e-3): Gaussians that most of the scene pushes against a bound
-        (the ground wants scales beyond ``scale_range``'s top) drag the shared head's pre-activations
-        for every Gaussian there, and a car Gaussian then sits at the 2 m cap with almost no gradient
-        to shrink it. Added to the loss (`TrainConfig.saturation_weight`), this keeps every
-        pre-activation within ``margin`` (sigmoid(4) = 0.982) where the data still moves it.
+        saturation (sigmoid'(7) ≈ 1e-3). Gaussians that most of the scene pushes against a bound (the
+        ground wants scales beyond ``scale_range``'s top) drag the shared heads there: in the shipped
+        SMALL model the car Gaussians' x-scale pre-activation has a median of 7. Added to the loss
+        (`TrainConfig.saturation_weight`), this keeps every pre-activation within ``margin``
+        (sigmoid(4) = 0.982), where the data still moves it. What it changed on the synthetic world
+        (the pre-activations, not car IoU) is in models/MODEL_CARD.md.
         """
         z = torch.cat([self.opacity(f), self.scale(f)], dim=-1)
         return F.relu(z.abs() - margin).square().mean()

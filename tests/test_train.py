@@ -261,7 +261,7 @@ def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch, capsys):
 
 def test_the_saturation_leash_restores_the_gradient_of_a_saturated_head():
     """GaussianHeads.saturation_penalty: mean relu(|z| - margin)² over the opacity and scale pre-activations;
-    where a sigmoid head is saturated (z = 10: gradient ~1e-4) the leash's gradient pulls z back inside the margin."""
+    where a sigmoid head is saturated (z = 10: sigmoid' = 4.5e-5) the leash's gradient pulls z back inside the margin."""
     from gem_core.heads import GaussianHeads
 
     heads = GaussianHeads(SMALL)
@@ -274,7 +274,7 @@ def test_the_saturation_leash_restores_the_gradient_of_a_saturated_head():
     penalty = heads.saturation_penalty(f, margin=4.0)
     assert penalty.item() == pytest.approx((36.0 + 4.0) / 4)     # mean over [opacity, 3 scales] of 5 Gaussians
     penalty.backward()
-    torch.testing.assert_close(heads.scale.bias.grad, torch.tensor([3.0, 0.0, -1.0]))   # 2·(|z|-m)·sign(z) / 4, x 5/5
+    torch.testing.assert_close(heads.scale.bias.grad, torch.tensor([3.0, 0.0, -1.0]))   # 5 Gaussians x 2·(|z|-m)·sign(z) / 20 entries
     assert float(heads.opacity.bias.grad.abs()) == 0.0
     # The data path alone barely moves the saturated scale: d scale / d z at z = 10 is (2 - 0.05)·sigmoid'(10).
     heads.zero_grad()
