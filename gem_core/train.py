@@ -180,6 +180,11 @@ def supervised_times(batch, present: bool = False) -> torch.Tensor:
     return times
 
 
+def _core(model: nn.Module) -> nn.Module:
+    """The GEM inside a DistributedDataParallel wrapper, or the model itself."""
+    return model.module if hasattr(model, "module") else model
+
+
 def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_world: bool = False,
                           history_grad: bool = True, times: torch.Tensor | None = None,
                           all_blocks: bool = False):
@@ -201,7 +206,7 @@ def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_worl
 
     features = None
     if not history_grad and torch.is_grad_enabled():
-        core = model.module if hasattr(model, "module") else model
+        core = _core(model)
         with torch.no_grad():
             features = core.encode_history(batch.images[:, :-1])
         features.append(core.encode(batch.images[:, -1]))
@@ -254,8 +259,7 @@ def compute_loss(model: nn.Module, batch, train_cfg: TrainConfig, model_grid: Gr
     if depth is not None:
         terms = terms._replace(total=terms.total + train_cfg.depth_weight * depth, depth=depth)
     if train_cfg.saturation_weight > 0:
-        core = model.module if hasattr(model, "module") else model
-        leash = core.heads.saturation_penalty(out.gaussian_features, train_cfg.saturation_margin)
+        leash = _core(model).heads.saturation_penalty(out.gaussian_features, train_cfg.saturation_margin)
         terms = terms._replace(total=terms.total + train_cfg.saturation_weight * leash, saturation=leash)
     return terms, probs_all[-1], labels
 
@@ -267,7 +271,7 @@ def keyframe_depth_loss(model: nn.Module, batch, out) -> torch.Tensor | None:
     """
     from gem_core.losses import depth_cross_entropy, lidar_depth_targets
 
-    cfg = (model.module if hasattr(model, "module") else model).cfg
+    cfg = _core(model).cfg
     probs = out.frame_features[-1].depth
     if not cfg.depth_bins or probs is None:
         return None
