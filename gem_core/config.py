@@ -99,6 +99,7 @@ class ModelConfig:
     mixing_out_points: int = 16          # points after adaptive point mixing
     ffn_dim: int = 512                   # hidden width of the refiner FFN
     rectify_scale: float = 1.0           # bound of one block's anchor step (logit units, normalised)
+    gated_blocks: int = 0                # the last N blocks add their update through gates that start at 0
     time_span: tuple[float, float] = (-2.0, 3.0)   # s, range of the temporal anchors μ_t
     sampler_checkpointing: bool = True   # recompute per-camera samples in backward (saves GPU memory)
     # --- depth-aware sampling (off with depth_bins = 0) --------------------------------------------
@@ -125,6 +126,9 @@ class ModelConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.gated_blocks <= self.num_blocks:
+            raise ValueError(f"ModelConfig.gated_blocks must be in [0, num_blocks={self.num_blocks}], "
+                             f"got {self.gated_blocks}")
         if self.embed_dim % self.num_heads:
             raise ValueError(f"ModelConfig.embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
         if self.fpn_channels % self.mixing_groups:

@@ -181,7 +181,8 @@ class GEM(nn.Module):
         # Learnable random initial anchors, uniform over the grid and the time span (stored as logits).
         self.anchor_logits = nn.Parameter(torch.logit(torch.rand(q, 4).clamp(0.01, 0.99)))
         self.gaussian_embed = nn.Parameter(torch.randn(q, d) * 0.02)  # initial f_G
-        self.blocks = nn.ModuleList(RefinerBlock(cfg) for _ in range(cfg.num_blocks))
+        self.blocks = nn.ModuleList(RefinerBlock(cfg, gated=k >= cfg.num_blocks - cfg.gated_blocks)
+                                    for k in range(cfg.num_blocks))
         self.heads = GaussianHeads(cfg)
         self.ego_motion_head = EgoMotionHead(cfg) if cfg.velocity_mode == "decoupled" else None
         self.planning_head = PlanningHead(cfg)

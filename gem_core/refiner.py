@@ -411,9 +411,15 @@ class InducedAttention(nn.Module):
 
 
 class RefinerBlock(nn.Module):
-    """One refiner block: (a) sampling + mixing, (b) induced attention, (c) anchor rectification."""
+    """One refiner block: (a) sampling + mixing, (b) induced attention, (c) anchor rectification.
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    A *gated* block (``gated=True``; the last ``cfg.gated_blocks`` blocks of a GEM) adds its update through
+    learnable gates that start at zero, ReZero / LayerScale style: f ← f + γ_f ⊙ (f̃ − f) with γ_f ∈ R^D and
+    u ← u + γ_u Δu with one γ_u per anchor coordinate. At γ = 0 the block is the identity, so a block appended
+    to a trained model (``tools/grow_blocks.py``) leaves its outputs unchanged until training opens the gates.
+    """
+
+    def __init__(self, cfg: ModelConfig, gated: bool = False) -> None:
         super().__init__()
         d = cfg.embed_dim
         self.pos_embed = nn.Sequential(nn.Linear(4, d), nn.ReLU(inplace=True), nn.Linear(d, d))
@@ -427,6 +433,10 @@ class RefinerBlock(nn.Module):
         low, high = anchor_bounds(cfg)
         self.register_buffer("low", low, persistent=False)
         self.register_buffer("high", high, persistent=False)
+        self.gated = gated
+        if gated:
+            self.gate_features = nn.Parameter(torch.zeros(d))
+            self.gate_anchors = nn.Parameter(torch.zeros(4))
 
     def forward(self, f: Tensor, anchor_logits: Tensor, velocity: Tensor, features: list[FrameFeatures],
                 intrinsics: Tensor, cam_to_ego: Tensor, frame_times: Tensor) -> tuple[Tensor, Tensor]:
@@ -444,10 +454,11 @@ class RefinerBlock(nn.Module):
         means, t_anchor = anchors_from_logits(anchor_logits, self.low, self.high)
         query = f + self.pos_embed(torch.sigmoid(anchor_logits))
         evidence = self.sampler(query, means, t_anchor, velocity, features, intrinsics, cam_to_ego, frame_times)
-        f = self.norm(query + evidence)
-        f = self.interaction(f)
-        delta = torch.tanh(self.rectify(f)) * self.rectify_scale  # (Δμ_s, Δμ_t) in logit units
-        return f, anchor_logits + delta
+        refined = self.interaction(self.norm(query + evidence))
+        delta = torch.tanh(self.rectify(refined)) * self.rectify_scale  # (Δμ_s, Δμ_t) in logit units
+        if self.gated:
+            return f + self.gate_features * (refined - f), anchor_logits + self.gate_anchors * delta
+        return refined, anchor_logits + delta
 
 
 __all__ = [

@@ -576,6 +576,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-gaussians", type=int, help="override ModelConfig.num_gaussians")
     p.add_argument("--embed-dim", type=int, help="override ModelConfig.embed_dim")
     p.add_argument("--num-blocks", type=int, help="override ModelConfig.num_blocks")
+    p.add_argument("--gated-blocks", type=int,
+                   help="override ModelConfig.gated_blocks: the last N blocks start as the identity (gates at 0); "
+                        "for blocks appended by tools/grow_blocks.py")
     p.add_argument("--velocity-mode", choices=("decoupled", "unified"), help="override ModelConfig.velocity_mode")
     p.add_argument("--num-cameras", type=int, help="override ModelConfig.num_cameras (the first N nuScenes cameras)")
     p.add_argument("--num-history", type=int, help="override ModelConfig.num_history (keyframes, newest included)")
@@ -645,7 +648,8 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
     model_cfg = PRESETS[args.preset]
     overrides = {}
     for field_name, value in (("num_gaussians", args.num_gaussians), ("embed_dim", args.embed_dim),
-                              ("num_blocks", args.num_blocks), ("num_cameras", args.num_cameras),
+                              ("num_blocks", args.num_blocks), ("gated_blocks", args.gated_blocks),
+                              ("num_cameras", args.num_cameras),
                               ("num_history", args.num_history), ("velocity_mode", args.velocity_mode),
                               ("anchor_init", getattr(args, "anchor_init", None))):
         if value is not None:

@@ -17,7 +17,7 @@ PAPER_TABLE = {
     "anchor_init": "random", "grid": GridConfig(), "fpn_channels": 256, "fpn_strides": (8, 16, 32),
     "backbone_frozen_bn": False, "num_points": 4, "offset_scale": 2.0, "offset_time_scale": 0.5,
     "mixing_groups": 8, "mixing_out_points": 16, "ffn_dim": 512, "rectify_scale": 1.0,
-    "time_span": (-2.0, 3.0), "sampler_checkpointing": True, "scale_range": (0.05, 2.0), "sigma_t_min": 0.05, "max_dynamic_speed": 30.0,
+    "gated_blocks": 0, "time_span": (-2.0, 3.0), "sampler_checkpointing": True, "scale_range": (0.05, 2.0), "sigma_t_min": 0.05, "max_dynamic_speed": 30.0,
     "ego_hidden_dim": 256,
     "depth_bins": 0, "depth_range": (1.0, 61.0),  # no depth head: the paper's sampler
 }

@@ -17,10 +17,17 @@ FAST = replace(SMALL, num_gaussians=128, num_latents=16, image_size=(64, 96))
 
 def _model(cfg) -> GEM:
     torch.manual_seed(0)
-    return GEM(cfg).eval()
+    model = GEM(cfg).eval()
+    with torch.no_grad():  # open the gates of gated blocks (they start at 0, the identity)
+        for block in model.blocks:
+            if block.gated:
+                block.gate_features.normal_(0.0, 0.5)
+                block.gate_anchors.normal_(0.0, 0.5)
+    return model
 
 
-@pytest.mark.parametrize("cfg", [FAST, replace(FAST, velocity_mode="unified")], ids=["decoupled", "unified"])
+@pytest.mark.parametrize("cfg", [FAST, replace(FAST, velocity_mode="unified"),
+                                 replace(FAST, num_blocks=3, gated_blocks=1)], ids=["decoupled", "unified", "gated"])
 def test_traced_matches_eager_on_a_new_input(cfg) -> None:
     model = _model(cfg)
     traced = TracedStreamer(model)
