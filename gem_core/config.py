@@ -198,6 +198,10 @@ class TrainConfig:
     # mean relu(|z| - margin)² (GaussianHeads.saturation_penalty); 0 = off (every model up to stage 5).
     saturation_weight: float = 0.0
     saturation_margin: float = 4.0
+    # Learning-rate multiplier of the gates of gated refiner blocks (``ModelConfig.gated_blocks``). Adam moves a
+    # parameter by about lr per step whatever its gradient's size, so gates that start at 0 would take ~1/lr
+    # steps to open; they get lr x this (and no weight decay, which would pull them back to the identity).
+    gate_lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
@@ -210,6 +214,8 @@ class TrainConfig:
         if not self.saturation_weight >= 0 or not self.saturation_margin > 0:
             raise ValueError(f"TrainConfig.saturation_weight must be >= 0 and saturation_margin > 0, got "
                              f"{self.saturation_weight} / {self.saturation_margin}")
+        if not self.gate_lr_scale > 0:
+            raise ValueError(f"TrainConfig.gate_lr_scale must be > 0, got {self.gate_lr_scale}")
         if self.lovasz_max_voxels < 0:
             raise ValueError(f"TrainConfig.lovasz_max_voxels must be >= 0 (0 = all), got {self.lovasz_max_voxels}")
 

@@ -185,6 +185,19 @@ def _core(model: nn.Module) -> nn.Module:
     return model.module if hasattr(model, "module") else model
 
 
+def parameter_groups(model: nn.Module, train_cfg: TrainConfig) -> list[dict]:
+    """AdamW parameter groups: every weight at the base rate, the gates of gated refiner blocks (names
+    ``blocks.K.gate_*``) at ``lr x gate_lr_scale`` without weight decay. The group's ``lr`` is the
+    multiplier times the base, so the schedule (a LambdaLR) scales both alike."""
+    gates, rest = [], []
+    for name, p in model.named_parameters():
+        (gates if ".gate_" in name else rest).append(p)
+    groups = [{"params": rest}]
+    if gates:
+        groups.append({"params": gates, "lr": train_cfg.lr * train_cfg.gate_lr_scale, "weight_decay": 0.0})
+    return groups
+
+
 def predict_probabilities(model: nn.Module, batch, grid: GridConfig, static_world: bool = False,
                           history_grad: bool = True, times: torch.Tensor | None = None,
                           all_blocks: bool = False):
@@ -433,7 +446,8 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
         from gem_core.backbone import encoder_inference_dtype
 
         model.encoder.set_training_dtype(encoder_inference_dtype(options.encoder_precision, device))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+    optimizer = torch.optim.AdamW(parameter_groups(model, train_cfg), lr=train_cfg.lr,
+                                  weight_decay=train_cfg.weight_decay)
 
     sampler = None
     if distributed:
@@ -610,6 +624,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(TrainConfig.saturation_weight, 0 = off): keeps them where their gradient has not vanished")
     p.add_argument("--saturation-margin", type=float, metavar="Z",
                    help="pre-activation magnitude the leash allows for free (TrainConfig.saturation_margin, 4)")
+    p.add_argument("--gate-lr-scale", type=float, metavar="K",
+                   help="learning-rate multiplier of gated blocks' gates (TrainConfig.gate_lr_scale, 1)")
     p.add_argument("--deep-supervision", action="store_true",
                    help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",
@@ -672,7 +688,7 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         train_over["lovasz_max_voxels"] = args.lovasz_max_voxels
     if getattr(args, "depth_weight", None) is not None:
         train_over["depth_weight"] = args.depth_weight
-    for field_name in ("saturation_weight", "saturation_margin"):
+    for field_name in ("saturation_weight", "saturation_margin", "gate_lr_scale"):
         if getattr(args, field_name, None) is not None:
             train_over[field_name] = getattr(args, field_name)
     if getattr(args, "deep_supervision", False):

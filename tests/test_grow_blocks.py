@@ -80,3 +80,22 @@ def test_gated_blocks_are_validated_and_growing_must_grow(tmp_path):
     with pytest.raises(SystemExit, match="must exceed the source's 2"):
         _tool().main([str(src), str(tmp_path / "same.pt"), "--num-blocks", "2"])
     assert not (tmp_path / "same.pt").exists()
+
+
+def test_gates_learn_at_their_own_rate_without_weight_decay():
+    from gem_core.config import TrainConfig
+    from gem_core.train import parameter_groups
+
+    tcfg = TrainConfig(lr=1e-3, gate_lr_scale=25.0)
+    plain = parameter_groups(GEM(CFG), tcfg)
+    assert len(plain) == 1
+    model = GEM(replace(CFG, num_blocks=3, gated_blocks=1))
+    groups = parameter_groups(model, tcfg)
+    gates = {id(model.blocks[2].gate_features), id(model.blocks[2].gate_anchors)}
+    assert {id(p) for p in groups[1]["params"]} == gates and groups[1]["weight_decay"] == 0.0
+    assert len(groups[0]["params"]) + 2 == len(list(model.parameters()))
+    opt = torch.optim.AdamW(groups, lr=tcfg.lr, weight_decay=0.01)
+    torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 0.5)  # the schedule scales both groups alike
+    assert [g["lr"] for g in opt.param_groups] == pytest.approx([5e-4, 1.25e-2])
+    with pytest.raises(ValueError, match="gate_lr_scale must be > 0"):
+        TrainConfig(gate_lr_scale=0.0)
