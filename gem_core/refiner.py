@@ -27,6 +27,7 @@ Anchors are carried as logits u [B, Q, 4]: μ = low + (high - low) · sigmoid(u)
 from __future__ import annotations
 
 import math
+import re
 
 import torch
 import torch.nn.functional as F
@@ -410,6 +411,11 @@ class InducedAttention(nn.Module):
         return self.broadcast(f, z)
 
 
+GATE_PARAMETER = re.compile(r"(^|\.)blocks\.\d+\.gate_(features|anchors)$")
+"""Names of the gated refiner blocks' gates (a DDP wrapper's ``module.`` prefix allowed; not the sampler's
+``gate_proj`` of depth-aware models)."""
+
+
 class RefinerBlock(nn.Module):
     """One refiner block: (a) sampling + mixing, (b) induced attention, (c) anchor rectification.
 
@@ -466,5 +472,5 @@ __all__ = [
     "sample_image_features",
     "sample_visible_features",
     "sample_image_features_reference", "AdaptiveMixing", "SpatioTemporalSampler", "MultiheadAttentionBlock",
-    "InducedAttention", "RefinerBlock",
+    "InducedAttention", "RefinerBlock", "GATE_PARAMETER",
 ]

@@ -45,6 +45,7 @@ from gem_core.checkpoint import load_checkpoint, save_checkpoint
 from gem_core.classes import FREE, NUM_CLASSES
 from gem_core.config import OCC3D_GRID, PRESETS, GridConfig, ModelConfig, TrainConfig
 from gem_core.losses import LossTerms, coarsen_labels, gem_loss
+from gem_core.refiner import GATE_PARAMETER
 
 __all__ = [
     "RunOptions",
@@ -186,12 +187,12 @@ def _core(model: nn.Module) -> nn.Module:
 
 
 def parameter_groups(model: nn.Module, train_cfg: TrainConfig) -> list[dict]:
-    """AdamW parameter groups: every weight at the base rate, the gates of gated refiner blocks (names
-    ``blocks.K.gate_*``) at ``lr x gate_lr_scale`` without weight decay. The group's ``lr`` is the
+    """AdamW parameter groups: every weight at the base rate, the gates of gated refiner blocks
+    (`GATE_PARAMETER`) at ``lr x gate_lr_scale`` without weight decay. The group's ``lr`` is the
     multiplier times the base, so the schedule (a LambdaLR) scales both alike."""
     gates, rest = [], []
     for name, p in model.named_parameters():
-        (gates if ".gate_" in name else rest).append(p)
+        (gates if GATE_PARAMETER.search(name) else rest).append(p)
     groups = [{"params": rest}]
     if gates:
         groups.append({"params": gates, "lr": train_cfg.lr * train_cfg.gate_lr_scale, "weight_decay": 0.0})

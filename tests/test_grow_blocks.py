@@ -35,12 +35,13 @@ def _trained_like(cfg) -> GEM:
     return model
 
 
-def test_grown_model_computes_what_the_source_did_until_its_gates_open(tmp_path):
-    src_model = _trained_like(CFG)
-    src = save_checkpoint(tmp_path / "src.pt", src_model, CFG, step=3)
+@pytest.mark.parametrize("cfg", [CFG, replace(CFG, depth_bins=8)], ids=["small", "depth"])
+def test_grown_model_computes_what_the_source_did_until_its_gates_open(tmp_path, cfg):
+    src_model = _trained_like(cfg)
+    src = save_checkpoint(tmp_path / "src.pt", src_model, cfg, step=3)
     assert _tool().main([str(src), str(tmp_path / "big.pt"), "--num-blocks", "3"]) == 0
     big = load_checkpoint(tmp_path / "big.pt")
-    assert big.model_config == replace(CFG, num_blocks=3, gated_blocks=1)
+    assert big.model_config == replace(cfg, num_blocks=3, gated_blocks=1)
     grown = GEM(big.model_config)
     grown.load_state_dict(big.model_state)
     assert [b.gated for b in grown.blocks] == [False, False, True]
@@ -48,7 +49,7 @@ def test_grown_model_computes_what_the_source_did_until_its_gates_open(tmp_path)
         torch.testing.assert_close(big.model_state[name], value, msg=name)
         if name.startswith("blocks.1."):
             torch.testing.assert_close(big.model_state["blocks.2." + name[len("blocks.1."):]], value, msg=name)
-    inp = GEMInput.example(CFG, speed=6.0, seed=2)
+    inp = GEMInput.example(cfg, speed=6.0, seed=2)
     src_model.eval(), grown.eval()
     with torch.no_grad():
         ref, out = src_model(inp), grown(inp)
@@ -87,9 +88,9 @@ def test_gates_learn_at_their_own_rate_without_weight_decay():
     from gem_core.train import parameter_groups
 
     tcfg = TrainConfig(lr=1e-3, gate_lr_scale=25.0)
-    plain = parameter_groups(GEM(CFG), tcfg)
+    plain = parameter_groups(GEM(replace(CFG, depth_bins=8)), tcfg)  # the sampler's gate_proj is no gate
     assert len(plain) == 1
-    model = GEM(replace(CFG, num_blocks=3, gated_blocks=1))
+    model = GEM(replace(CFG, num_blocks=3, gated_blocks=1, depth_bins=8))
     groups = parameter_groups(model, tcfg)
     gates = {id(model.blocks[2].gate_features), id(model.blocks[2].gate_anchors)}
     assert {id(p) for p in groups[1]["params"]} == gates and groups[1]["weight_decay"] == 0.0

@@ -20,15 +20,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gem_core.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from gem_core.model import GEM  # noqa: E402
+from gem_core.refiner import GATE_PARAMETER  # noqa: E402
 
 
 def grow(state: dict[str, torch.Tensor], old_blocks: int, new_blocks: int, model: GEM) -> dict[str, torch.Tensor]:
     """The state dict with blocks ``old_blocks .. new_blocks - 1`` copied from block ``old_blocks - 1``, gates 0."""
     last = f"blocks.{old_blocks - 1}."
-    out = {k: v for k, v in state.items()}
+    out = dict(state)
     for k in range(old_blocks, new_blocks):
         for name, value in state.items():
-            if name.startswith(last) and ".gate_" not in name:
+            if name.startswith(last) and not GATE_PARAMETER.search(name):
                 out[f"blocks.{k}." + name[len(last):]] = value.clone()
         block = model.blocks[k]
         out[f"blocks.{k}.gate_features"] = torch.zeros_like(block.gate_features)
