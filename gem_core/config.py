@@ -201,7 +201,9 @@ class TrainConfig:
     # Learning-rate multiplier of the gates of gated refiner blocks (``ModelConfig.gated_blocks``). Adam moves a
     # parameter by about lr per step whatever its gradient's size, so gates that start at 0 would take ~1/lr
     # steps to open; they get lr x this (and no weight decay, which would pull them back to the identity).
-    gate_lr_scale: float = 1.0
+    # 25 measured: at 1 the third block grown from stage 5 had |γ_f| 0.002 after 200 steps (lr 4e-4); at 25 the
+    # gates opened to 0.13 (features, mean) and 0.04-0.45 (anchors) over 1,400 steps (models/MODEL_CARD.md).
+    gate_lr_scale: float = 25.0
 
     def __post_init__(self) -> None:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):

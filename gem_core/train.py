@@ -626,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--saturation-margin", type=float, metavar="Z",
                    help="pre-activation magnitude the leash allows for free (TrainConfig.saturation_margin, 4)")
     p.add_argument("--gate-lr-scale", type=float, metavar="K",
-                   help="learning-rate multiplier of gated blocks' gates (TrainConfig.gate_lr_scale, 1)")
+                   help="learning-rate multiplier of gated blocks' gates (TrainConfig.gate_lr_scale, 25)")
     p.add_argument("--deep-supervision", action="store_true",
                    help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",

@@ -46,7 +46,7 @@ TRAIN_TABLE = {
     "lovasz_max_voxels": 0,  # Lovász on every supervised voxel (gem-train --lovasz-max-voxels subsamples)
     "depth_weight": 1.0,  # only for models with a depth head
     "saturation_weight": 0.0, "saturation_margin": 4.0,  # the head leash is off unless asked for (not in the paper)
-    "gate_lr_scale": 1.0,  # gated blocks' gates learn at the base rate unless asked
+    "gate_lr_scale": 25.0,  # gated blocks' gates (no preset has any) open at 25x the base rate
 }
 
 
