@@ -85,7 +85,8 @@ class ModelConfig:
     num_waypoints: int = 6               # planning steps, frame_dt apart
     velocity_mode: str = "decoupled"     # "decoupled" (v_scene + α v_dyn) or "unified"
     covariance: str = "structured"       # "structured" (Σ_{s|t}, σ_t) or "full4d"
-    anchor_init: str = "random"          # "random" or "lidar"
+    anchor_init: str = "random"          # "random", "lidar" or "depth" (the depth head's surface points)
+    anchor_init_limit: int = 0           # at most this many anchors start at those points (0: up to Q)
     grid: GridConfig = field(default_factory=GridConfig)
     # --- backbone / FPN -------------------------------------------------------------------------
     fpn_channels: int = 256              # C, channels of every FPN level
@@ -116,8 +117,8 @@ class ModelConfig:
             raise ValueError(f"velocity_mode must be 'decoupled' or 'unified', got {self.velocity_mode!r}")
         if self.covariance not in ("structured", "full4d"):
             raise ValueError(f"covariance must be 'structured' or 'full4d', got {self.covariance!r}")
-        if self.anchor_init not in ("random", "lidar"):
-            raise ValueError(f"anchor_init must be 'random' or 'lidar', got {self.anchor_init!r}")
+        if self.anchor_init not in ("random", "lidar", "depth"):
+            raise ValueError(f"anchor_init must be 'random', 'lidar' or 'depth', got {self.anchor_init!r}")
         if self.backbone_depth not in (18, 34, 50):
             raise ValueError(f"backbone_depth must be 18, 34 or 50, got {self.backbone_depth}")
         positive = ("num_gaussians", "embed_dim", "num_latents", "num_blocks", "num_heads", "num_cameras",
@@ -147,6 +148,11 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.time_span must be (low, high) with high > low, got {self.time_span}")
         if self.depth_bins < 0:
             raise ValueError(f"ModelConfig.depth_bins must be >= 0 (0 = no depth head), got {self.depth_bins}")
+        if self.anchor_init_limit < 0:
+            raise ValueError(f"ModelConfig.anchor_init_limit must be >= 0 (0 = up to Q), got {self.anchor_init_limit}")
+        if self.anchor_init == "depth" and not self.depth_bins:
+            raise ValueError("ModelConfig.anchor_init 'depth' starts the anchors at the depth head's surface points: "
+                             "it needs depth_bins > 0")
         if self.depth_bins and 8 not in self.fpn_strides:
             raise ValueError(f"ModelConfig.depth_bins needs the stride-8 FPN level, fpn_strides is {self.fpn_strides}")
         if not 0 <= self.depth_range[0] < self.depth_range[1]:
@@ -257,13 +263,19 @@ SMALL_LIDAR = replace(SMALL, anchor_init="lidar")
 SMALL_DEPTH = replace(SMALL, depth_bins=60)
 """SMALL with depth-aware sampling: a per-pixel depth distribution (1 m bins, 1-61 m; trained on the keyframe's
 LiDAR, camera-only at inference) weights every image sample by how likely its point lies on the seen surface."""
+SMALL_DEPTH_ANCHORS = replace(SMALL_DEPTH, anchor_init="depth", anchor_init_limit=1_024)
+"""SMALL_DEPTH with half of its anchors started at the surfaces its own depth head sees in the keyframe
+(GaussianFormer-2's depth-based initialisation, μ_t = 0), the other half learned (spread over the time span, as
+the forecast needs: the LiDAR-initialised run, all anchors at μ_t = 0, perceived better and forecast worse).
+Camera-only: no LiDAR at inference."""
 
 PRESETS: dict[str, ModelConfig] = {
     "PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400, "GAUSSIANS_12800": GAUSSIANS_12800,
     "UNIFIED_VELOCITY": UNIFIED_VELOCITY, "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR,
-    "SMALL_LIDAR": SMALL_LIDAR, "SMALL_DEPTH": SMALL_DEPTH,
+    "SMALL_LIDAR": SMALL_LIDAR, "SMALL_DEPTH": SMALL_DEPTH, "SMALL_DEPTH_ANCHORS": SMALL_DEPTH_ANCHORS,
 }
 """Named presets, for command-line tools that pick one by name (``--preset SMALL``)."""
 
 __all__ += ["ModelConfig", "TrainConfig", "PAPER", "SMALL", "GAUSSIANS_6400", "GAUSSIANS_12800",
-            "UNIFIED_VELOCITY", "FULL_4D", "PAPER_LIDAR", "SMALL_LIDAR", "SMALL_DEPTH", "PRESETS"]
+            "UNIFIED_VELOCITY", "FULL_4D", "PAPER_LIDAR", "SMALL_LIDAR", "SMALL_DEPTH",
+            "SMALL_DEPTH_ANCHORS", "PRESETS"]

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from gem_core.backbone import FrameFeatures, ImageEncoder
 from gem_core.config import ModelConfig
 from gem_core.gaussians import FullGaussianWorld, GaussianWorld
-from gem_core.geometry import make_transform
+from gem_core.geometry import make_transform, transform_points
 from gem_core.heads import (EgoMotionHead, GaussianAttributes, GaussianHeads, PlanningHead, dynamic_weight,
                             ego_induced_velocity)
 from gem_core.refiner import RefinerBlock, anchor_bounds, anchors_from_logits, logits_from_anchors
@@ -163,6 +163,49 @@ def _check_input(inp: GEMInputLike, cfg: ModelConfig) -> tuple[int, int, int]:
     return b, t, n
 
 
+DEPTH_ANCHOR_MIN_MASS = 0.3
+"""A depth cell gives an anchor when its mode bin and the two beside it hold at least this probability mass
+(the head spreads its mass where it sees no surface, e.g. sky, which it was never supervised on)."""
+
+
+def depth_surface_points(depth_probs: Tensor, intrinsics: Tensor, cam_to_ego: Tensor, image_size: tuple[int, int],
+                         depth_range: tuple[float, float], min_mass: float = DEPTH_ANCHOR_MIN_MASS) -> Tensor:
+    """One point per confident depth cell of one frame's cameras: the cell's centre ray at its decoded depth.
+
+    The depth of a cell is the probability-weighted mean of the centres of its mode bin and the two beside it
+    (sub-bin precision where the two-hot training targets put a surface between two centres).
+
+    Args:
+        depth_probs: [N, NB, h, w] per-cell depth distributions over uniform bins of ``depth_range``.
+        intrinsics: [N, 3, 3] pixels, for images of ``image_size`` (H, W); cam_to_ego: [N, 4, 4].
+        min_mass: cells whose three bins hold less mass are dropped.
+
+    Returns:
+        [P, 3] metres in the frame's ego body.
+    """
+    n, nb, h, w = depth_probs.shape
+    lo, hi = depth_range
+    step = (hi - lo) / nb
+    probs = depth_probs.float()
+    mode = probs.argmax(1, keepdim=True)                                           # [N, 1, h, w]
+    window = (mode + torch.arange(-1, 2, device=probs.device).view(1, 3, 1, 1)).clamp(0, nb - 1)
+    mass = probs.gather(1, window)                                                 # [N, 3, h, w]
+    if nb > 1:  # at the first / last bin the clamped window repeats the mode: count it once
+        mass[:, 0] = torch.where(mode[:, 0] == 0, torch.zeros_like(mass[:, 0]), mass[:, 0])
+        mass[:, 2] = torch.where(mode[:, 0] == nb - 1, torch.zeros_like(mass[:, 2]), mass[:, 2])
+    total = mass.sum(1)                                                            # [N, h, w]
+    depth = lo + ((window.to(probs.dtype) + 0.5) * step * mass).sum(1) / total.clamp_min(1e-9)
+    stride_y, stride_x = image_size[0] / h, image_size[1] / w
+    v, u = torch.meshgrid((torch.arange(h, device=probs.device, dtype=probs.dtype) + 0.5) * stride_y,
+                          (torch.arange(w, device=probs.device, dtype=probs.dtype) + 0.5) * stride_x, indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, h * w, 3)         # [1, hw, 3]
+    rays = pix @ torch.linalg.inv(intrinsics.to(probs.dtype)).transpose(-1, -2)     # [N, hw, 3], z = 1
+    pts_cam = rays * depth.reshape(n, h * w, 1)
+    pts = transform_points(cam_to_ego.to(probs.dtype), pts_cam)                     # [N, hw, 3]
+    keep = (total >= min_mass).reshape(n, h * w)
+    return pts[keep]
+
+
 class GEM(nn.Module):
     """The Gaussian Evolution Model.
 
@@ -201,11 +244,11 @@ class GEM(nn.Module):
                 for k in range(t)]
 
     def initial_anchors(self, batch_size: int, lidar_points: Sequence[Tensor | None] | Tensor | None) -> Tensor:
-        """Anchor logits [B, Q, 4]: the learned random anchors, or (``anchor_init="lidar"``) in-grid LiDAR
-        points subsampled evenly (deterministic) with the remainder padded by the learned random anchors;
+        """Anchor logits [B, Q, 4]: the learned random anchors, or (``anchor_init="lidar"`` / ``"depth"``: the
+        LiDAR cloud / the depth head's surface points) in-grid points subsampled evenly (deterministic) with the remainder padded by the learned random anchors;
         μ_t of LiDAR anchors is 0 (the cloud's time). A missing cloud (None) gives all random anchors."""
         u = self.anchor_logits[None].expand(batch_size, -1, -1)
-        if self.cfg.anchor_init != "lidar" or lidar_points is None:
+        if self.cfg.anchor_init == "random" or lidar_points is None:
             return u
         if isinstance(lidar_points, Tensor):
             if lidar_points.dim() != 3 or lidar_points.shape[-1] != 3 or lidar_points.shape[0] != batch_size:
@@ -221,7 +264,7 @@ class GEM(nn.Module):
                 continue
             if cloud.dim() != 2 or cloud.shape[1] != 3:
                 raise ValueError(f"lidar_points[{b}] must be [P, 3], got {tuple(cloud.shape)}")
-            points = self.lidar_anchor_positions(cloud.to(u.dtype))
+            points = self.lidar_anchor_positions(cloud.to(u.dtype), self.cfg.anchor_init_limit or None)
             count = points.shape[0]
             if count == 0:
                 rows.append(u[b])
@@ -231,7 +274,27 @@ class GEM(nn.Module):
             rows.append(torch.cat([lidar_u, u[b, count:]], dim=0))
         return torch.stack(rows)
 
-    def lidar_anchor_positions(self, cloud: Tensor) -> Tensor:
+    @torch.no_grad()
+    def depth_anchor_clouds(self, keyframe: FrameFeatures, intrinsics: Tensor, cam_to_ego: Tensor,
+                            ego_to_current: Tensor) -> list[Tensor]:
+        """The surface points the depth head sees in the keyframe's cameras (``anchor_init="depth"``): per
+        stride-8 cell of every camera with a confident depth, the point at that depth on the cell's centre ray,
+        in the current ego frame. :meth:`initial_anchors` spreads them over space as it does a LiDAR cloud.
+
+        Args:
+            keyframe: the newest frame's `FrameFeatures` (with ``depth``).
+            intrinsics, cam_to_ego: [B, N, 3, 3] / [B, N, 4, 4] of that frame; ego_to_current: [B, 4, 4].
+
+        Returns:
+            B clouds [P_b, 3] metres (no gradient: the anchors' placement is not learned through the depth).
+        """
+        if keyframe.depth is None:
+            raise ValueError("anchor_init 'depth' needs the depth head's distributions (FrameFeatures.depth)")
+        return [transform_points(ego_to_current[b], depth_surface_points(
+                    keyframe.depth[b], intrinsics[b], cam_to_ego[b], keyframe.image_size, self.cfg.depth_range))
+                for b in range(keyframe.depth.shape[0])]
+
+    def lidar_anchor_positions(self, cloud: Tensor, limit: int | None = None) -> Tensor:
         """The LiDAR points a cloud's anchors start at: its points strictly inside the grid, at most Q of them,
         spread over space rather than over the scan (deterministic).
 
@@ -244,14 +307,15 @@ class GEM(nn.Module):
 
         Args:
             cloud: [P, 3] metres, current ego frame.
+            limit: at most this many points (``ModelConfig.anchor_init_limit``); None: Q.
 
         Returns:
-            [min(P_inside, Q), 3] metres (the first anchors of :meth:`initial_anchors`, in order); with at
-            most Q points inside, those points in their order.
+            [min(P_inside, limit), 3] metres (the first anchors of :meth:`initial_anchors`, in order); with at
+            most ``limit`` points inside, those points in their order.
         """
         lo, hi = self.anchor_low[:3], self.anchor_high[:3]
         inside = cloud[((cloud > lo) & (cloud < hi)).all(-1)]
-        q = self.cfg.num_gaussians
+        q = min(self.cfg.num_gaussians, limit or self.cfg.num_gaussians)
         if inside.shape[0] <= q:
             return inside
         voxel = float(self.cfg.grid.voxel_size)
@@ -324,7 +388,12 @@ class GEM(nn.Module):
                 if ff.batch_size != b or ff.num_cameras != n:
                     raise ValueError(f"features[{k}] is for B={ff.batch_size}, N={ff.num_cameras}; "
                                      f"the input has B={b}, N={n}")
-        anchor_logits = self.initial_anchors(b, getattr(inp, "lidar_points", None))
+        if self.cfg.anchor_init == "depth":
+            clouds = self.depth_anchor_clouds(features[-1], inp.intrinsics[:, -1], inp.cam_to_ego[:, -1],
+                                              inp.ego_to_current[:, -1])
+        else:
+            clouds = getattr(inp, "lidar_points", None)
+        anchor_logits = self.initial_anchors(b, clouds)
         f = self.gaussian_embed[None].expand(b, -1, -1)
         # Before any world exists, every Gaussian moves as the static scene does under the measured ego motion.
         means0, _ = anchors_from_logits(anchor_logits, self.anchor_low, self.anchor_high)

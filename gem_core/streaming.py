@@ -181,9 +181,9 @@ class StreamingEngine:
                 self.encoder_note = f"ONNX Runtime encoder unavailable ({type(exc).__name__}: {exc}); running torch"
         self.traced: TracedStreamer | None = None
         self.runtime, self.runtime_note = "eager", ""
-        if runtime == "torchscript" and self.uses_lidar:
-            self.runtime_note = ("TorchScript not used: the model is LiDAR-initialised (anchor_init 'lidar') and "
-                                 "the traced refine graph takes no LiDAR cloud; running eager")
+        if runtime == "torchscript" and self.cfg.anchor_init != "random":
+            self.runtime_note = (f"TorchScript not used: the model starts its anchors at points (anchor_init "
+                                 f"{self.cfg.anchor_init!r}), which the traced refine graph does not; running eager")
         elif runtime == "torchscript":
             try:
                 # the encoder is traced only when it runs in torch (not on ONNX Runtime)
@@ -337,7 +337,7 @@ class StreamingEngine:
         inp = self.model_input(frames, cam_to_ego, lidar_points)
         features = [f.cache.features for f in frames]
         cloud = None if inp.lidar_points is None else inp.lidar_points[0]
-        anchors = 0 if cloud is None else int(self.model.lidar_anchor_positions(cloud).shape[0])
+        anchors = 0 if cloud is None else int(self.model.lidar_anchor_positions(cloud, self.cfg.anchor_init_limit or None).shape[0])
         if self.traced is not None:  # never for a LiDAR model (see the constructor)
             world, waypoints = self.traced.forward(inp, features)
         else:

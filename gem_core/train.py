@@ -609,9 +609,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--class-weights", metavar="balanced|W0,...,W17",
                    help="weight the CE per class: 'balanced' (inverse sqrt frequency of the training labels, "
                         "see balanced_class_weights) or 18 comma-separated numbers; default unweighted")
-    p.add_argument("--anchor-init", choices=("random", "lidar"),
+    p.add_argument("--anchor-init", choices=("random", "lidar", "depth"),
                    help="override ModelConfig.anchor_init: 'lidar' starts the anchors at the keyframe's LIDAR_TOP "
-                        "points (mu_t = 0), the paper's LiDAR-init row (presets PAPER_LIDAR / SMALL_LIDAR)")
+                        "points (mu_t = 0), the paper's LiDAR-init row (presets PAPER_LIDAR / SMALL_LIDAR); "
+                        "'depth' at the surfaces the model's depth head sees (needs a depth head: SMALL_DEPTH_ANCHORS)")
     p.add_argument("--no-camera-mask", action="store_true", help="supervise every voxel, not only camera-visible ones")
     p.add_argument("--no-present", action="store_true",
                    help="do not supervise the present (t = 0); default: the present and the future times")

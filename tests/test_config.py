@@ -7,14 +7,14 @@ from dataclasses import fields, replace
 import pytest
 
 from gem_core.config import (FULL_4D, GAUSSIANS_6400, GAUSSIANS_12800, OCC3D_GRID, PAPER, PAPER_LIDAR, PRESETS, SMALL,
-                             SMALL_DEPTH, SMALL_LIDAR,
+                             SMALL_DEPTH, SMALL_DEPTH_ANCHORS, SMALL_LIDAR,
                              UNIFIED_VELOCITY, GridConfig, ModelConfig, TrainConfig)
 
 PAPER_TABLE = {
     "num_gaussians": 25_600, "embed_dim": 256, "num_latents": 1_280, "num_blocks": 3, "num_heads": 8,
     "backbone_depth": 50, "image_size": (256, 704), "num_cameras": 6, "num_history": 5, "frame_dt": 0.5,
     "horizon": 3.0, "num_waypoints": 6, "velocity_mode": "decoupled", "covariance": "structured",
-    "anchor_init": "random", "grid": GridConfig(), "fpn_channels": 256, "fpn_strides": (8, 16, 32),
+    "anchor_init": "random", "anchor_init_limit": 0, "grid": GridConfig(), "fpn_channels": 256, "fpn_strides": (8, 16, 32),
     "backbone_frozen_bn": False, "num_points": 4, "offset_scale": 2.0, "offset_time_scale": 0.5,
     "mixing_groups": 8, "mixing_out_points": 16, "ffn_dim": 512, "rectify_scale": 1.0,
     "gated_blocks": 0, "time_span": (-2.0, 3.0), "sampler_checkpointing": True, "scale_range": (0.05, 2.0), "sigma_t_min": 0.05, "max_dynamic_speed": 30.0,
@@ -36,6 +36,7 @@ DIFFERENCES = {
     "FULL_4D": {"covariance": "full4d"},
 }
 DIFFERENCES["SMALL_DEPTH"] = {**DIFFERENCES["SMALL"], "depth_bins": 60}
+DIFFERENCES["SMALL_DEPTH_ANCHORS"] = {**DIFFERENCES["SMALL_DEPTH"], "anchor_init": "depth", "anchor_init_limit": 1_024}
 
 TRAIN_TABLE = {
     "lr": 2e-4, "weight_decay": 0.01, "epochs": 20, "batch_size": 1, "warmup_iters": 500, "grad_clip": 35.0,
@@ -71,7 +72,7 @@ def test_presets_registry_is_complete() -> None:
     assert PRESETS == {"PAPER": PAPER, "SMALL": SMALL, "GAUSSIANS_6400": GAUSSIANS_6400,
                        "GAUSSIANS_12800": GAUSSIANS_12800, "UNIFIED_VELOCITY": UNIFIED_VELOCITY,
                        "FULL_4D": FULL_4D, "PAPER_LIDAR": PAPER_LIDAR, "SMALL_LIDAR": SMALL_LIDAR,
-                       "SMALL_DEPTH": SMALL_DEPTH}
+                       "SMALL_DEPTH": SMALL_DEPTH, "SMALL_DEPTH_ANCHORS": SMALL_DEPTH_ANCHORS}
 
 
 def test_train_config_defaults() -> None:

@@ -201,7 +201,7 @@ def test_engine_starts_the_anchors_at_the_cloud_and_does_not_trace_a_lidar_model
     torch.set_num_threads(1)
     engine = StreamingEngine.load(TINY_LIDAR, "", "cpu", "float32", runtime="torchscript", encoder_runtime="torch")
     assert engine.uses_lidar and engine.runtime == "eager" and engine.traced is None
-    assert "LiDAR-initialised" in engine.runtime_note and "traced refine graph takes no LiDAR cloud" in engine.runtime_note
+    assert "anchor_init 'lidar'" in engine.runtime_note and "traced refine graph does not" in engine.runtime_note
     frames, cam_to_ego = _frames(TINY_LIDAR)
     rng = np.random.default_rng(1)
     cloud = np.concatenate([rng.uniform([-30, -30, -0.5], [30, 30, 4.0], (40, 3)),   # in the grid

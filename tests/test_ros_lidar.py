@@ -120,7 +120,7 @@ def test_the_cloud_starts_the_anchors_and_bad_clouds_are_counted() -> None:
         world = probe.received["/gem_node/gaussians"][-1]
         observed = stamp_to_ns(world.header.stamp)
         assert world.header.frame_id == "base_link"
-        assert "TorchScript not used: the model is LiDAR-initialised" in node.output()
+        assert "TorchScript not used: the model starts its anchors at points (anchor_init 'lidar')" in node.output()
 
         diag = probe.wait_for(lambda: int(_diag(probe).get("lidar_points_last_forecast", 0) or 0) > 0, 10.0)
         values = _diag(probe)
