@@ -131,7 +131,7 @@ def test_the_cloud_starts_the_anchors_and_bad_clouds_are_counted() -> None:
         assert values["lidar_points_last_forecast"] == "30" and values["lidar_anchors_last_forecast"] == "30", values
         assert int(values["lidar_points_non_finite"]) == 2 * received, values  # two NaN points in each cloud
         assert values["lidar_offset_ms_last_forecast"] == "+0.0", values
-        assert values["network_runtime"] == "eager" and "LiDAR" in values["network_runtime_reason"], values
+        assert values["network_runtime"] == "eager" and "anchor_init 'lidar'" in values["network_runtime_reason"], values
 
         # The cloud reached the model: the ego drives straight at 5 m/s and the cloud carries the keyframe's
         # stamp, so in the ego frame at the observation the points are where the mount puts them.

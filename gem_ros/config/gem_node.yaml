@@ -76,7 +76,7 @@ gem_node:
     # meaningless; a warning is logged).
     checkpoint: ''
     # Model configuration preset: PAPER, SMALL, GAUSSIANS_6400, GAUSSIANS_12800, UNIFIED_VELOCITY, FULL_4D,
-    # PAPER_LIDAR, SMALL_LIDAR, SMALL_DEPTH.
+    # PAPER_LIDAR, SMALL_LIDAR, SMALL_DEPTH, SMALL_DEPTH_ANCHORS.
     preset: SMALL
     # Override of the preset's number of Gaussians Q (0 = preset value).
     model_num_gaussians: 0
