@@ -245,8 +245,9 @@ class GEM(nn.Module):
 
     def initial_anchors(self, batch_size: int, lidar_points: Sequence[Tensor | None] | Tensor | None) -> Tensor:
         """Anchor logits [B, Q, 4]: the learned random anchors, or (``anchor_init="lidar"`` / ``"depth"``: the
-        LiDAR cloud / the depth head's surface points) in-grid points subsampled evenly (deterministic) with the remainder padded by the learned random anchors;
-        μ_t of LiDAR anchors is 0 (the cloud's time). A missing cloud (None) gives all random anchors."""
+        LiDAR cloud / the depth head's surface points) in-grid points spread over space (deterministic,
+        :meth:`lidar_anchor_positions`) with the remainder padded by the learned random anchors; μ_t of those
+        anchors is 0 (the keyframe's time). A missing cloud (None) gives all random anchors."""
         u = self.anchor_logits[None].expand(batch_size, -1, -1)
         if self.cfg.anchor_init == "random" or lidar_points is None:
             return u
@@ -264,7 +265,7 @@ class GEM(nn.Module):
                 continue
             if cloud.dim() != 2 or cloud.shape[1] != 3:
                 raise ValueError(f"lidar_points[{b}] must be [P, 3], got {tuple(cloud.shape)}")
-            points = self.lidar_anchor_positions(cloud.to(u.dtype), self.cfg.anchor_init_limit or None)
+            points = self.lidar_anchor_positions(cloud.to(u.dtype))
             count = points.shape[0]
             if count == 0:
                 rows.append(u[b])
@@ -294,28 +295,28 @@ class GEM(nn.Module):
                     keyframe.depth[b], intrinsics[b], cam_to_ego[b], keyframe.image_size, self.cfg.depth_range))
                 for b in range(keyframe.depth.shape[0])]
 
-    def lidar_anchor_positions(self, cloud: Tensor, limit: int | None = None) -> Tensor:
-        """The LiDAR points a cloud's anchors start at: its points strictly inside the grid, at most Q of them,
-        spread over space rather than over the scan (deterministic).
+    def lidar_anchor_positions(self, cloud: Tensor) -> Tensor:
+        """The points a cloud's anchors start at: its points strictly inside the grid, at most
+        ``cfg.anchor_init_limit`` (0: Q) of them, spread over space rather than over the scan (deterministic).
+        The cloud is a LiDAR scan or the depth head's surface points (:meth:`depth_anchor_clouds`).
 
         A spinning LiDAR puts most of its returns on the road near the ego, so taking every k-th point of
         the scan spends the anchors there (the first ``SMALL_LIDAR`` run: 2,048 anchors mostly on road).
-        With more in-grid points than Q, the points are merged per occupancy voxel (``cfg.grid.voxel_size``;
-        the anchor is the mean of the voxel's points), and when more voxels than Q remain they are taken
+        With more in-grid points than the limit, the points are merged per occupancy voxel (``cfg.grid.voxel_size``;
+        the anchor is the mean of the voxel's points), and when more voxels than that remain they are taken
         round-robin over 4x-coarser cells: first one voxel of every coarse cell, then a second, ... so every
         region the scan reached gets anchors before any region gets many.
 
         Args:
             cloud: [P, 3] metres, current ego frame.
-            limit: at most this many points (``ModelConfig.anchor_init_limit``); None: Q.
 
         Returns:
             [min(P_inside, limit), 3] metres (the first anchors of :meth:`initial_anchors`, in order); with at
-            most ``limit`` points inside, those points in their order.
+            most ``limit`` points inside (limit = anchor_init_limit or Q), those points in their order.
         """
         lo, hi = self.anchor_low[:3], self.anchor_high[:3]
         inside = cloud[((cloud > lo) & (cloud < hi)).all(-1)]
-        q = min(self.cfg.num_gaussians, limit or self.cfg.num_gaussians)
+        q = min(self.cfg.num_gaussians, self.cfg.anchor_init_limit or self.cfg.num_gaussians)
         if inside.shape[0] <= q:
             return inside
         voxel = float(self.cfg.grid.voxel_size)

@@ -337,7 +337,7 @@ class StreamingEngine:
         inp = self.model_input(frames, cam_to_ego, lidar_points)
         features = [f.cache.features for f in frames]
         cloud = None if inp.lidar_points is None else inp.lidar_points[0]
-        anchors = 0 if cloud is None else int(self.model.lidar_anchor_positions(cloud, self.cfg.anchor_init_limit or None).shape[0])
+        anchors = 0 if cloud is None else int(self.model.lidar_anchor_positions(cloud).shape[0])
         if self.traced is not None:  # never for a LiDAR model (see the constructor)
             world, waypoints = self.traced.forward(inp, features)
         else:

@@ -75,7 +75,7 @@ def test_the_model_starts_its_first_anchors_at_its_depth_surfaces_and_learns_the
     feats = model.encode_history(inp.images)
     clouds = model.depth_anchor_clouds(feats[-1], inp.intrinsics[:, -1], inp.cam_to_ego[:, -1],
                                        inp.ego_to_current[:, -1])
-    expected = model.lidar_anchor_positions(clouds[0], TINY.anchor_init_limit)
+    expected = model.lidar_anchor_positions(clouds[0])
     count = expected.shape[0]
     assert 0 < count <= TINY.anchor_init_limit
     anchors = model.initial_anchors(1, clouds)
