@@ -92,9 +92,11 @@ class RunOptions:
         progress: show a tqdm bar (rank 0 only).
         log_every: print one line every N steps to stderr (rank 0; medians of those N steps: losses and
             seconds per step) — feedback for an unattended run's log file; 0 = none.
-        encoder_precision: "float32" (default) or "bfloat16": mixed precision for the image encoder only
-            (ResNet + FPN under autocast, float32 weights, gradients and features; see
-            ``ImageEncoder.set_training_dtype``) — a faster CPU step where the CPU has AMX.
+        encoder_precision: "float32" (default), "bfloat16" or "auto": mixed precision for the image encoder
+            only (ResNet + FPN under autocast, float32 weights, gradients and features; see
+            ``ImageEncoder.set_training_dtype``) — a faster CPU step where the CPU has AMX (a SMALL step at
+            256 x 448 on two threads of an AMX Xeon: 5.3 -> 3.5 s). "auto" = bfloat16 exactly where the CPU
+            has AMX (as the node's ``encoder_precision: auto``), float32 elsewhere.
         occ3d_root: the Occ3D-nuScenes folder (gts/, annotations.json); None = ``data``.
         backbone_weights: a torchvision-format ResNet state dict (ImageNet) loaded into the image
             backbone before training (strict keys; ignored when resuming); None = Kaiming init.
@@ -446,7 +448,11 @@ def train(model_cfg: ModelConfig, train_cfg: TrainConfig, options: RunOptions,
     if options.encoder_precision != "float32":
         from gem_core.backbone import encoder_inference_dtype
 
-        model.encoder.set_training_dtype(encoder_inference_dtype(options.encoder_precision, device))
+        encoder_dtype = encoder_inference_dtype(options.encoder_precision, device)
+        model.encoder.set_training_dtype(encoder_dtype)
+        if rank == 0:
+            print(f"gem-train: image encoder in {str(encoder_dtype).removeprefix('torch.')} "
+                  f"(--encoder-precision {options.encoder_precision})", file=sys.stderr)
     optimizer = torch.optim.AdamW(parameter_groups(model, train_cfg), lr=train_cfg.lr,
                                   weight_decay=train_cfg.weight_decay)
 
@@ -632,9 +638,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also supervise every earlier refiner block's world (TrainConfig.deep_supervision)")
     p.add_argument("--no-history-grad", action="store_true",
                    help="train the backbone through the newest frame only (older frames encoded without gradient)")
-    p.add_argument("--encoder-precision", choices=("float32", "bfloat16"), default="float32",
+    p.add_argument("--encoder-precision", choices=("float32", "bfloat16", "auto"), default="float32",
                    help="image encoder compute dtype in training: bfloat16 = mixed precision for the ResNet + "
-                        "FPN only (faster on CPUs with AMX); default %(default)s")
+                        "FPN only (faster on CPUs with AMX); auto = bfloat16 where the CPU has AMX, else "
+                        "float32; default %(default)s")
     p.add_argument("--seed", type=int, help="TrainConfig.seed")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--out", default="runs/gem", help="output folder")

@@ -233,9 +233,11 @@ def test_resume_continues_where_it_stopped(synth_root, tmp_path):
 
 
 def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch, capsys):
-    """gem-train through DistributedDataParallel + DistributedSampler with gloo, world size 1."""
+    """gem-train through DistributedDataParallel + DistributedSampler with gloo, world size 1; the encoder's
+    precision "auto" resolves as the node's does (bfloat16 exactly where the CPU has AMX) and is reported."""
     import socket
 
+    from gem_core.backbone import cpu_has_amx
     from gem_core.train import main
 
     with socket.socket() as s:
@@ -250,9 +252,11 @@ def test_cli_with_gloo_process_group(synth_root, tmp_path, monkeypatch, capsys):
     rc = main(["--data", str(synth_root), "--version", DEFAULT_VERSION, "--split", "all", "--preset", "SMALL",
                "--num-gaussians", "64", "--num-cameras", "1", "--num-history", "2", "--image-size", "32", "64",
                "--grid-voxel", "1.6", "--max-steps", "2", "--samples", "2", "--device", "cpu", "--ddp",
-               "--out", str(out), "--no-progress", "--log-every", "1"])
+               "--out", str(out), "--no-progress", "--log-every", "1", "--encoder-precision", "auto"])
     assert rc == 0
     log = capsys.readouterr().err
+    dtype = "bfloat16" if cpu_has_amx() else "float32"
+    assert f"gem-train: image encoder in {dtype} (--encoder-precision auto)" in log, log
     for step in (1, 2):  # without a bar, --log-every prints a line of medians per N steps
         assert f"gem-train: step {step}/2 total=" in log and " s/step (medians of 1 steps)" in log, log
     ck = load_checkpoint(out / "final.pt")
