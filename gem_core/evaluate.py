@@ -27,7 +27,8 @@ The camera mask (``mask_camera`` of each future GT) is ON by default, as in the 
 (and OccWorld's forecasting evaluation); ``--no-camera-mask`` scores every voxel. Collision rates are
 the occupancy-based variant of :mod:`gem_core.metrics` (no GT boxes here): not directly comparable to
 box-based numbers in papers; in model mode the box-based rate (GT agent boxes from sample_annotation,
-OccWorld's denominator: all samples) is reported beside it. ``--json FILE`` (``-`` = stdout) writes the
+OccWorld's denominator: all samples) is reported beside it. Every score is also given per band of distance
+from the ego (0-10, 10-20, 20-30, >= 30 m; ``by_range``). ``--json FILE`` (``-`` = stdout) writes the
 scores for machines.
 """
 
@@ -48,7 +49,8 @@ import torch
 
 from gem_core.config import OCC3D_GRID, GridConfig
 from gem_core.geometry import pose_matrix_wxyz
-from gem_core.metrics import HorizonScores, OccupancyMetrics, PlanningMetrics
+from gem_core.metrics import (HORIZON_STEPS, HorizonScores, OccupancyMetrics, PlanningMetrics, RangeOccupancyMetrics,
+                              at_horizons)
 
 __all__ = [
     "BASELINES",
@@ -77,6 +79,9 @@ class EvalReport:
     # t = 0 against the keyframe's own labels (model mode): the ceiling of every later horizon; copy-last is
     # perfect there by construction. None in saved-prediction mode.
     present: OccupancyMetrics | None = None
+    # the same scores per band of distance from the ego (forecast steps; the present in model mode)
+    by_range: RangeOccupancyMetrics | None = None
+    present_by_range: RangeOccupancyMetrics | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready scores (NaN -> None); percentages are NOT applied here (fractions, metres)."""
@@ -104,7 +109,12 @@ class EvalReport:
             },
             "planning": None,
             "present": None,
+            "by_range": None,
         }
+        if self.by_range is not None:
+            pbr = self.present_by_range
+            out["by_range"] = {"edges_m": list(self.by_range.edges), "forecast": self.by_range.to_dict(),
+                               "present": pbr.to_dict() if pbr is not None else None}
         if self.present is not None:
             pr = self.present
             out["present"] = {"miou": pr.miou_per_step()[0], "iou": pr.iou_per_step()[0],
@@ -146,6 +156,7 @@ def format_tables(report: dict[str, Any]) -> str:
     if present is not None:
         lines.append(f"{'present (t = 0)':<24} | mIoU {_fmt(present['miou'])}  IoU {_fmt(present['iou'])}"
                      "   (the ceiling of every horizon)")
+    lines += _range_lines(report)
     plan = report.get("planning")
     lines.append("")
     if plan is None:
@@ -163,6 +174,26 @@ def format_tables(report: dict[str, Any]) -> str:
         lines.append(f"  occupancy collision denominator: {plan.get('collision_denominator', '')}")
         lines += _box_collision_lines(plan, name)
     return "\n".join(lines)
+
+
+def _range_lines(report: dict[str, Any]) -> list[str]:
+    """mIoU / IoU at 1 / 2 / 3 s (and the present's, where scored) per band of distance from the ego."""
+    br = report.get("by_range")
+    if not br:
+        return []
+    lines = ["", "By distance from the ego (horizontal, voxel column centre)",
+             f"{'band':<24} | {'mIoU (%) 1s / 2s / 3s':^22} | {'IoU (%) 1s / 2s / 3s':^22} | present mIoU / IoU"]
+    present = br.get("present") or [None] * len(br["forecast"])
+    for band, now in zip(br["forecast"], present):
+        name = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
+        m = at_horizons(band["miou_per_step"]) if len(band["miou_per_step"]) > max(HORIZON_STEPS) else None
+        i = at_horizons(band["iou_per_step"]) if m is not None else None
+        row = f"{name:<24} | " + (" ".join(_fmt(v) for v in (m.s1, m.s2, m.s3)) if m else f"{'-':^20}") + "  | " \
+            + (" ".join(_fmt(v) for v in (i.s1, i.s2, i.s3)) if i else f"{'-':^20}") + "  |"
+        if now is not None:
+            row += f" {_fmt(now['miou_per_step'][0])} {_fmt(now['iou_per_step'][0])}"
+        lines.append(row)
+    return lines
 
 
 def _box_collision_lines(plan: dict[str, Any], name: str) -> list[str]:
@@ -210,6 +241,8 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples)
     occ: OccupancyMetrics | None = None
     present = OccupancyMetrics(1, use_camera_mask=camera_mask)
+    by_range: RangeOccupancyMetrics | None = None
+    present_by_range = RangeOccupancyMetrics(1, grid, use_camera_mask=camera_mask)
     plan: PlanningMetrics | None = None  # created on the first model batch; copy-last has no plan
     n = 0
     iterator = loader
@@ -222,6 +255,7 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
         k = batch.future_labels.shape[1]
         if occ is None:
             occ = OccupancyMetrics(k, use_camera_mask=camera_mask)
+            by_range = RangeOccupancyMetrics(k, grid, use_camera_mask=camera_mask)
         labels, mask = coarsen_labels(batch.future_labels, batch.future_mask, factor)
         cur, cur_mask = coarsen_labels(batch.current_labels, batch.current_mask, factor)
         if baseline == "copy-last":
@@ -240,10 +274,14 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
                                   [b if b is not None else torch.zeros(0, 6) for b in batch.future_boxes])
         occ.update(pred, labels, mask)
         present.update(pred_now, cur, cur_mask, step=0)
+        assert by_range is not None
+        by_range.update(pred, labels, mask)
+        present_by_range.update(pred_now, cur, cur_mask, step=0)
         n += batch.batch_size
     if occ is None:
         raise ValueError("the dataset is empty: nothing to evaluate")
     return EvalReport(occupancy=occ, planning=plan, samples=n, camera_mask=camera_mask, present=present,
+                      by_range=by_range, present_by_range=present_by_range,
                       method=method or ("GEM" if baseline == "none" else f"GEM {baseline}" if baseline == "motion-off"
                                         else "copy last GT"))
 
@@ -368,6 +406,7 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
     if not folders:
         raise FileNotFoundError(f"no predictions under {pred_root} (expected <scene>/<token>/labels.npz)")
     occ = OccupancyMetrics(num_future, use_camera_mask=camera_mask)
+    by_range = RangeOccupancyMetrics(num_future, grid, use_camera_mask=camera_mask)
     plan = PlanningMetrics(num_future)
     n = 0
     for folder in folders:
@@ -392,8 +431,10 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
             lab = load_labels(label_path(gt_root, scene, ft), grid)  # names from annotations.json, checked
             gt_labels[k], valid[k] = lab.semantics, True
             step_mask = torch.from_numpy(lab.mask_camera)
-            occ.update(torch.from_numpy(sem[k].astype(np.int64)), torch.from_numpy(lab.semantics.astype(np.int64)),
-                       step_mask, step=k)
+            pred_k = torch.from_numpy(sem[k].astype(np.int64))
+            gt_k = torch.from_numpy(lab.semantics.astype(np.int64))
+            occ.update(pred_k, gt_k, step_mask, step=k)
+            by_range.update(pred_k, gt_k, step_mask, step=k)
         if waypoints is not None and valid.any() and "ego_pose" in frames[token]:
             now = np.linalg.inv(_pose_matrix(frames[token]["ego_pose"], f"{ann_path} {scene}/{token}"))
             gt_wp = np.zeros((num_future, 2))
@@ -405,7 +446,7 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
                         torch.from_numpy(gt_labels.astype(np.int64))[None], grid, torch.from_numpy(valid)[None])
         n += 1
     return EvalReport(occupancy=occ, planning=plan if plan.l2_count.sum() > 0 else None, samples=n,
-                      camera_mask=camera_mask, method=method or pred_root.name)
+                      camera_mask=camera_mask, by_range=by_range, method=method or pred_root.name)
 
 
 # --- command line ------------------------------------------------------------------------------------

@@ -7,6 +7,9 @@ Occupancy (Occ3D / OccWorld protocol):
       but not in the mean; a class absent from both GT and prediction is NaN and skipped);
     * geometry IoU: the IoU of "occupied" (label ≠ 17), derived from the same matrix;
     * "1 s / 2 s / 3 s" = future step indices 1, 3, 5 (0-based, 0.5 s apart); Avg = mean of the three.
+    * by range (:class:`RangeOccupancyMetrics`): the same matrices per band of horizontal distance from the
+      ego (voxel column centre to the ego origin; bands 0-10, 10-20, 20-30 and >= 30 m by default), so a
+      score can be told apart by how far away the scene is (the bands' matrices sum to the whole one).
 
 Planning (ST-P3 convention, as OccWorld's ``metric_stp3.py``; and the per-step "_single" one):
     * L2 at X s: ST-P3 = mean over the steps up to X of the per-step L2; single = the L2 at that step;
@@ -47,6 +50,9 @@ __all__ = [
     "geometry_iou",
     "at_horizons",
     "OccupancyMetrics",
+    "RANGE_EDGES_M",
+    "range_bands",
+    "RangeOccupancyMetrics",
     "waypoint_l2",
     "path_headings",
     "ego_box_corners",
@@ -63,6 +69,7 @@ EGO_WIDTH: float = 1.85    # m
 EGO_CENTER_OFFSET: float = 0.5  # m, box centre ahead of the waypoint along the heading
 BEV_CELL: float = 0.5           # m, cell of the box-based collision raster
 BEV_HALF_EXTENT: float = 50.0   # m, the raster covers [-50, 50) m in x and y
+RANGE_EDGES_M: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0)  # lower edges of the range bands; the last is open
 
 
 class HorizonScores(NamedTuple):
@@ -187,6 +194,88 @@ class OccupancyMetrics:
     def iou(self) -> HorizonScores:
         """Geometry IoU at 1 s / 2 s / 3 s / Avg (needs K ≥ 6)."""
         return at_horizons(self.iou_per_step())
+
+
+def range_bands(grid: GridConfig = OCC3D_GRID, edges: tuple[float, ...] = RANGE_EDGES_M) -> Tensor:
+    """The range band of every voxel column: [X, Y] int64, band b holds the columns whose centre lies at a
+    horizontal distance d from the ego origin with edges[b] <= d < edges[b + 1] (the last band is open).
+
+    Raises:
+        ValueError: edges not strictly increasing from 0.
+    """
+    if not edges or edges[0] != 0.0 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise ValueError(f"range band edges must increase strictly from 0, got {edges}")
+    nx, ny, _ = grid.shape
+    xs = grid.x_range[0] + (torch.arange(nx, dtype=torch.float64) + 0.5) * grid.voxel_size
+    ys = grid.y_range[0] + (torch.arange(ny, dtype=torch.float64) + 0.5) * grid.voxel_size
+    dist = torch.hypot(xs[:, None], ys[None, :])
+    return torch.bucketize(dist, torch.tensor(edges[1:], dtype=torch.float64), right=True)
+
+
+class RangeOccupancyMetrics:
+    """:class:`OccupancyMetrics` per range band (:func:`range_bands`): confusion [K, R, 18, 18].
+
+    Args:
+        num_steps: K steps.
+        grid: the grid the labels are on (it fixes each voxel's band).
+        use_camera_mask: count only mask = True voxels when a mask is given.
+        edges: the bands' lower edges in metres.
+    """
+
+    def __init__(self, num_steps: int, grid: GridConfig = OCC3D_GRID, use_camera_mask: bool = True,
+                 edges: tuple[float, ...] = RANGE_EDGES_M) -> None:
+        self.num_steps = num_steps
+        self.use_camera_mask = use_camera_mask
+        self.edges = tuple(float(e) for e in edges)
+        self.band = range_bands(grid, self.edges)
+        self.confusion = torch.zeros(num_steps, len(self.edges), NUM_CLASSES, NUM_CLASSES, dtype=torch.int64)
+
+    def _add(self, k: int, pred: Tensor, gt: Tensor, mask: Tensor | None) -> None:
+        if pred.shape != gt.shape or tuple(gt.shape[-3:-1]) != tuple(self.band.shape):
+            raise ValueError(f"pred {tuple(pred.shape)} and gt {tuple(gt.shape)} must be [..., X, Y, Z] on the "
+                             f"grid's {tuple(self.band.shape)} columns")
+        band = self.band.to(gt.device)[..., None].expand(gt.shape)
+        p, g, r = pred.reshape(-1).long(), gt.reshape(-1).long(), band.reshape(-1)
+        if mask is not None and self.use_camera_mask:
+            keep = mask.reshape(-1).bool()
+            p, g, r = p[keep], g[keep], r[keep]
+        if p.numel() and (p.min() < 0 or p.max() >= NUM_CLASSES or g.min() < 0 or g.max() >= NUM_CLASSES):
+            raise ValueError(f"labels must lie in [0, {NUM_CLASSES})")
+        c = NUM_CLASSES
+        counts = torch.bincount((r * c + g) * c + p, minlength=len(self.edges) * c * c)
+        self.confusion[k] += counts.reshape(len(self.edges), c, c).cpu()
+
+    def update(self, pred: Tensor, gt: Tensor, mask: Tensor | None = None, step: int | None = None) -> None:
+        """Add predictions; the same shapes and ``step`` convention as :meth:`OccupancyMetrics.update`."""
+        if step is not None:
+            if not 0 <= step < self.num_steps:
+                raise ValueError(f"step {step} outside [0, {self.num_steps})")
+            self._add(step, pred, gt, mask)
+            return
+        if pred.dim() != 5 or pred.shape[1] != self.num_steps:
+            raise ValueError(f"pred must be [B, {self.num_steps}, X, Y, Z] without step=, got {tuple(pred.shape)}")
+        for k in range(self.num_steps):
+            self._add(k, pred[:, k], gt[:, k], None if mask is None else mask[:, k])
+
+    def merge(self, other: "RangeOccupancyMetrics") -> None:
+        """Add another accumulator's counts (same bands)."""
+        if other.edges != self.edges:
+            raise ValueError(f"range bands differ: {self.edges} vs {other.edges}")
+        self.confusion += other.confusion
+
+    def to_dict(self) -> list[dict]:
+        """One entry per band: its edges (``to_m`` None = open), mIoU, IoU and class IoU per step (fractions)."""
+        out = []
+        for b, lo in enumerate(self.edges):
+            conf = self.confusion[:, b]
+            out.append({
+                "from_m": lo, "to_m": self.edges[b + 1] if b + 1 < len(self.edges) else None,
+                "voxels_per_step": conf.sum(dim=(-1, -2)).tolist(),
+                "miou_per_step": [mean_iou(conf[k]) for k in range(self.num_steps)],
+                "iou_per_step": [geometry_iou(conf[k]) for k in range(self.num_steps)],
+                "class_iou_per_step": torch.stack([per_class_iou(conf[k]) for k in range(self.num_steps)]).tolist(),
+            })
+        return out
 
 
 def waypoint_l2(pred: Tensor, gt: Tensor) -> Tensor:

@@ -182,6 +182,20 @@ def test_copy_last_baseline_on_a_synth_scene(tmp_path):
     assert torch.equal(report.present.confusion[0], present_conf)
     assert scores["present"]["miou"] == pytest.approx(1.0) and scores["present"]["iou"] == pytest.approx(1.0)
     assert "present (t = 0)" in format_tables(scores)
+    # by range: the bands' matrices sum to the whole one, and the nearest band is the count within 10 m
+    from gem_core.metrics import range_bands
+
+    assert torch.equal(report.by_range.confusion.sum(dim=1), report.occupancy.confusion)
+    assert torch.equal(report.present_by_range.confusion.sum(dim=1), report.present.confusion)
+    near = (range_bands(SMALL.grid) == 0)[..., None]
+    conf_near = sum(confusion_matrix(s.current_labels, s.future_labels[5], s.future_mask[5] & near)
+                    for s in (ds[0], ds[1]))
+    assert torch.equal(report.by_range.confusion[5, 0], conf_near)
+    bands = scores["by_range"]["forecast"]
+    assert [(b["from_m"], b["to_m"]) for b in bands] == [(0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, None)]
+    assert bands[0]["miou_per_step"][5] == pytest.approx(mean_iou(conf_near))
+    assert scores["by_range"]["present"][0]["iou_per_step"][0] == pytest.approx(1.0)
+    assert "By distance from the ego" in format_tables(scores) and ">= 30 m" in format_tables(scores)
     assert main_json_roundtrip(root, tmp_path) == pytest.approx(scores["occupancy"]["miou"]["avg"])
 
 

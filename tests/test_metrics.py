@@ -143,3 +143,33 @@ def test_collision_rates_exclude_gt_collisions():
     assert (single.s1, single.s2, single.s3) == (1.0, 1.0, 0.0)
     st = pm.collision()
     assert (st.s1, st.s2, st.s3) == pytest.approx((0.5, 0.5, 2 / 6))
+
+
+def test_range_bands_follow_the_distance_from_the_ego():
+    """Each voxel column's band is set by its centre's horizontal distance from the ego origin."""
+    import torch
+
+    from gem_core.config import OCC3D_GRID
+    from gem_core.metrics import RangeOccupancyMetrics, range_bands
+
+    band = range_bands(OCC3D_GRID)
+    assert band.shape == (200, 200) and band.dtype == torch.int64
+    # column (100, 100) is centred at (0.2, 0.2) m; (124, 100) at (9.8, 0.2); (125, 100) at (10.2, 0.2)
+    assert band[100, 100] == 0 and band[124, 100] == 0 and band[125, 100] == 1
+    assert band[0, 0] == 3 and band[199, 100] == 3  # the corners and the edges (39.8 m) are beyond 30 m
+    assert torch.bincount(band.reshape(-1)).tolist() == [int((band == b).sum()) for b in range(4)]
+    with pytest.raises(ValueError, match="increase strictly from 0"):
+        range_bands(OCC3D_GRID, (0.0, 20.0, 10.0))
+    with pytest.raises(ValueError, match="increase strictly from 0"):
+        range_bands(OCC3D_GRID, (5.0, 10.0))
+    acc = RangeOccupancyMetrics(2, OCC3D_GRID)
+    gt = torch.full((1, 2, 200, 200, 16), 17)
+    gt[0, :, 124, 100, 3] = 4   # a car voxel 9.8 m ahead (band 0) and one 10.2 m ahead (band 1)
+    gt[0, :, 125, 100, 3] = 4
+    pred = gt.clone()
+    pred[0, 1, 125, 100, 3] = 17  # missed at step 1 only
+    acc.update(pred, gt)
+    d = acc.to_dict()
+    assert d[0]["class_iou_per_step"][1][4] == pytest.approx(1.0) and d[1]["class_iou_per_step"][1][4] == 0.0
+    assert d[1]["class_iou_per_step"][0][4] == pytest.approx(1.0)
+    assert sum(b["voxels_per_step"][0] for b in d) == 200 * 200 * 16
