@@ -182,7 +182,8 @@ def _range_lines(report: dict[str, Any]) -> list[str]:
     if not br:
         return []
     lines = ["", "By distance from the ego (horizontal, voxel column centre)",
-             f"{'band':<24} | {'mIoU (%) 1s / 2s / 3s':^22} | {'IoU (%) 1s / 2s / 3s':^22} | present mIoU / IoU"]
+             f"{'band':<24} | {'mIoU (%) 1s / 2s / 3s':^22} | {'IoU (%) 1s / 2s / 3s':^22} |"
+             + (" present mIoU / IoU" if br.get("present") else "")]
     present = br.get("present") or [None] * len(br["forecast"])
     for band, now in zip(br["forecast"], present):
         name = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
