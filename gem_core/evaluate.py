@@ -176,6 +176,11 @@ def format_tables(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _nan_for_none(values: list) -> list[float]:
+    """JSON's None (a NaN score: nothing of it seen) back to NaN."""
+    return [math.nan if v is None else v for v in values]
+
+
 def _range_lines(report: dict[str, Any]) -> list[str]:
     """mIoU / IoU at 1 / 2 / 3 s (and the present's, where scored) per band of distance from the ego."""
     br = report.get("by_range")
@@ -187,8 +192,8 @@ def _range_lines(report: dict[str, Any]) -> list[str]:
     present = br.get("present") or [None] * len(br["forecast"])
     for band, now in zip(br["forecast"], present):
         name = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
-        m = at_horizons(band["miou_per_step"]) if len(band["miou_per_step"]) > max(HORIZON_STEPS) else None
-        i = at_horizons(band["iou_per_step"]) if m is not None else None
+        m = at_horizons(_nan_for_none(band["miou_per_step"])) if len(band["miou_per_step"]) > max(HORIZON_STEPS) else None
+        i = at_horizons(_nan_for_none(band["iou_per_step"])) if m is not None else None
         row = f"{name:<24} | " + (" ".join(_fmt(v) for v in (m.s1, m.s2, m.s3)) if m else f"{'-':^20}") + "  | " \
             + (" ".join(_fmt(v) for v in (i.s1, i.s2, i.s3)) if i else f"{'-':^20}") + "  |"
         if now is not None:

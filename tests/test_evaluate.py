@@ -196,6 +196,11 @@ def test_copy_last_baseline_on_a_synth_scene(tmp_path):
     assert bands[0]["miou_per_step"][5] == pytest.approx(mean_iou(conf_near))
     assert scores["by_range"]["present"][0]["iou_per_step"][0] == pytest.approx(1.0)
     assert "By distance from the ego" in format_tables(scores) and ">= 30 m" in format_tables(scores)
+    # a band with nothing in it (NaN scores, None in JSON) prints dashes, not an error
+    empty = json.loads(json.dumps(scores))
+    empty["by_range"]["forecast"][3]["miou_per_step"] = [None] * 6
+    empty["by_range"]["forecast"][3]["iou_per_step"] = [None] * 6
+    assert ">= 30 m" in format_tables(empty)
     assert main_json_roundtrip(root, tmp_path) == pytest.approx(scores["occupancy"]["miou"]["avg"])
 
 
