@@ -245,8 +245,7 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
         raise ValueError(f"baseline must be one of {BASELINES}, got {baseline!r}")
     factor = coarsening_factor(label_grid, grid)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate_samples)
-    occ: OccupancyMetrics | None = None
-    present = OccupancyMetrics(1, use_camera_mask=camera_mask)
+    # counted per range band; the whole grid's matrices are the bands' sums
     by_range: RangeOccupancyMetrics | None = None
     present_by_range = RangeOccupancyMetrics(1, grid, use_camera_mask=camera_mask)
     plan: PlanningMetrics | None = None  # created on the first model batch; copy-last has no plan
@@ -259,8 +258,7 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
     for batch in iterator:
         batch = batch.to(device)
         k = batch.future_labels.shape[1]
-        if occ is None:
-            occ = OccupancyMetrics(k, use_camera_mask=camera_mask)
+        if by_range is None:
             by_range = RangeOccupancyMetrics(k, grid, use_camera_mask=camera_mask)
         labels, mask = coarsen_labels(batch.future_labels, batch.future_mask, factor)
         cur, cur_mask = coarsen_labels(batch.current_labels, batch.current_mask, factor)
@@ -278,15 +276,13 @@ def evaluate_model(model, dataset, baseline: str = "none", camera_mask: bool = T
             if batch.future_boxes is not None:
                 plan.update_boxes(out.waypoints, batch.future_waypoints,
                                   [b if b is not None else torch.zeros(0, 6) for b in batch.future_boxes])
-        occ.update(pred, labels, mask)
-        present.update(pred_now, cur, cur_mask, step=0)
-        assert by_range is not None
         by_range.update(pred, labels, mask)
         present_by_range.update(pred_now, cur, cur_mask, step=0)
         n += batch.batch_size
-    if occ is None:
+    if by_range is None:
         raise ValueError("the dataset is empty: nothing to evaluate")
-    return EvalReport(occupancy=occ, planning=plan, samples=n, camera_mask=camera_mask, present=present,
+    return EvalReport(occupancy=by_range.total(), planning=plan, samples=n, camera_mask=camera_mask,
+                      present=present_by_range.total(),
                       by_range=by_range, present_by_range=present_by_range,
                       method=method or ("GEM" if baseline == "none" else f"GEM {baseline}" if baseline == "motion-off"
                                         else "copy last GT"))
@@ -411,8 +407,7 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
     folders = sorted({p.parent for p in found})
     if not folders:
         raise FileNotFoundError(f"no predictions under {pred_root} (expected <scene>/<token>/labels.npz)")
-    occ = OccupancyMetrics(num_future, use_camera_mask=camera_mask)
-    by_range = RangeOccupancyMetrics(num_future, grid, use_camera_mask=camera_mask)
+    by_range = RangeOccupancyMetrics(num_future, grid, use_camera_mask=camera_mask)  # the whole = the bands' sum
     plan = PlanningMetrics(num_future)
     n = 0
     for folder in folders:
@@ -437,10 +432,8 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
             lab = load_labels(label_path(gt_root, scene, ft), grid)  # names from annotations.json, checked
             gt_labels[k], valid[k] = lab.semantics, True
             step_mask = torch.from_numpy(lab.mask_camera)
-            pred_k = torch.from_numpy(sem[k].astype(np.int64))
-            gt_k = torch.from_numpy(lab.semantics.astype(np.int64))
-            occ.update(pred_k, gt_k, step_mask, step=k)
-            by_range.update(pred_k, gt_k, step_mask, step=k)
+            by_range.update(torch.from_numpy(sem[k].astype(np.int64)),
+                            torch.from_numpy(lab.semantics.astype(np.int64)), step_mask, step=k)
         if waypoints is not None and valid.any() and "ego_pose" in frames[token]:
             now = np.linalg.inv(_pose_matrix(frames[token]["ego_pose"], f"{ann_path} {scene}/{token}"))
             gt_wp = np.zeros((num_future, 2))
@@ -451,7 +444,7 @@ def evaluate_predictions(pred_root: str | Path, gt_root: str | Path, camera_mask
             plan.update(torch.from_numpy(waypoints[:num_future, :2])[None], torch.from_numpy(gt_wp)[None],
                         torch.from_numpy(gt_labels.astype(np.int64))[None], grid, torch.from_numpy(valid)[None])
         n += 1
-    return EvalReport(occupancy=occ, planning=plan if plan.l2_count.sum() > 0 else None, samples=n,
+    return EvalReport(occupancy=by_range.total(), planning=plan if plan.l2_count.sum() > 0 else None, samples=n,
                       camera_mask=camera_mask, by_range=by_range, method=method or pred_root.name)
 
 

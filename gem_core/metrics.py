@@ -108,10 +108,28 @@ def confusion_matrix(pred: Tensor, gt: Tensor, mask: Tensor | None = None, num_c
     if mask is not None:
         keep = mask.reshape(-1).bool()
         p, g = p[keep], g[keep]
+    _check_labels(p, g, num_classes)
+    return torch.bincount(g * num_classes + p, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+
+
+def _check_labels(p: Tensor, g: Tensor, num_classes: int) -> None:
     if p.numel() and (p.min() < 0 or p.max() >= num_classes or g.min() < 0 or g.max() >= num_classes):
         raise ValueError(f"labels must lie in [0, {num_classes}); got pred range [{p.min()}, {p.max()}], "
                          f"gt range [{g.min()}, {g.max()}]")
-    return torch.bincount(g * num_classes + p, minlength=num_classes * num_classes).reshape(num_classes, num_classes)
+
+
+def _add_steps(num_steps: int, pred: Tensor, gt: Tensor, mask: Tensor | None, step: int | None, add) -> None:
+    """The step convention of the accumulators' ``update``: everything to ``step`` when given, else [B, K, ...]
+    split over the K steps; ``add(k, pred, gt, mask)`` counts one step."""
+    if step is not None:
+        if not 0 <= step < num_steps:
+            raise ValueError(f"step {step} outside [0, {num_steps})")
+        add(step, pred, gt, mask)
+        return
+    if pred.dim() != 5 or pred.shape[1] != num_steps:
+        raise ValueError(f"pred must be [B, {num_steps}, X, Y, Z] without step=, got {tuple(pred.shape)}")
+    for k in range(num_steps):
+        add(k, pred[:, k], gt[:, k], None if mask is None else mask[:, k])
 
 
 def per_class_iou(conf: Tensor) -> Tensor:
@@ -162,16 +180,10 @@ class OccupancyMetrics:
             mask: same shape, bool camera mask (ignored unless ``use_camera_mask``).
             step: when given, everything is added to that step's matrix.
         """
-        m = mask if self.use_camera_mask else None
-        if step is not None:
-            if not 0 <= step < self.num_steps:
-                raise ValueError(f"step {step} outside [0, {self.num_steps})")
-            self.confusion[step] += confusion_matrix(pred, gt, m).cpu()
-            return
-        if pred.dim() != 5 or pred.shape[1] != self.num_steps:
-            raise ValueError(f"pred must be [B, {self.num_steps}, X, Y, Z] without step=, got {tuple(pred.shape)}")
-        for k in range(self.num_steps):
-            self.confusion[k] += confusion_matrix(pred[:, k], gt[:, k], None if m is None else m[:, k]).cpu()
+        def add(k: int, p: Tensor, g: Tensor, m: Tensor | None) -> None:
+            self.confusion[k] += confusion_matrix(p, g, m).cpu()
+
+        _add_steps(self.num_steps, pred, gt, mask if self.use_camera_mask else None, step, add)
 
     def merge(self, other: "OccupancyMetrics") -> None:
         """Add another accumulator's counts (e.g. from another process)."""
@@ -239,23 +251,20 @@ class RangeOccupancyMetrics:
         if mask is not None and self.use_camera_mask:
             keep = mask.reshape(-1).bool()
             p, g, r = p[keep], g[keep], r[keep]
-        if p.numel() and (p.min() < 0 or p.max() >= NUM_CLASSES or g.min() < 0 or g.max() >= NUM_CLASSES):
-            raise ValueError(f"labels must lie in [0, {NUM_CLASSES})")
+        _check_labels(p, g, NUM_CLASSES)
         c = NUM_CLASSES
         counts = torch.bincount((r * c + g) * c + p, minlength=len(self.edges) * c * c)
         self.confusion[k] += counts.reshape(len(self.edges), c, c).cpu()
 
     def update(self, pred: Tensor, gt: Tensor, mask: Tensor | None = None, step: int | None = None) -> None:
         """Add predictions; the same shapes and ``step`` convention as :meth:`OccupancyMetrics.update`."""
-        if step is not None:
-            if not 0 <= step < self.num_steps:
-                raise ValueError(f"step {step} outside [0, {self.num_steps})")
-            self._add(step, pred, gt, mask)
-            return
-        if pred.dim() != 5 or pred.shape[1] != self.num_steps:
-            raise ValueError(f"pred must be [B, {self.num_steps}, X, Y, Z] without step=, got {tuple(pred.shape)}")
-        for k in range(self.num_steps):
-            self._add(k, pred[:, k], gt[:, k], None if mask is None else mask[:, k])
+        _add_steps(self.num_steps, pred, gt, mask, step, self._add)
+
+    def total(self) -> OccupancyMetrics:
+        """The whole grid's scores: the bands' matrices summed (each voxel lies in exactly one band)."""
+        whole = OccupancyMetrics(self.num_steps, use_camera_mask=self.use_camera_mask)
+        whole.confusion = self.confusion.sum(dim=1)
+        return whole
 
     def merge(self, other: "RangeOccupancyMetrics") -> None:
         """Add another accumulator's counts (same bands)."""
