@@ -14,8 +14,10 @@ SITE := $(VENV)/lib/python3.11/site-packages
 STAMPS := $(VENV)/.stamps
 PYTEST_ARGS ?=
 # Parallel test processes of the fast tier (pytest-xdist; each module's tests stay on one worker, which shares
-# the module's node; each worker gets cores / workers torch threads: tests/conftest.py). 0 = one process.
-TEST_WORKERS ?= 2
+# the module's node; each worker gets cores / workers torch threads, at least one: tests/conftest.py). 0 = one
+# process. Three on two cores: much of the suite waits on ROS processes and DDS, so a third worker fills the gaps
+# (measured on the 2-core AVX2-only AMD EPYC: 285 s of tests with two workers, 258 s with three).
+TEST_WORKERS ?= 3
 
 MSG_FILES := $(wildcard msg_defs/msg/*.msg msg_defs/srv/*.srv vendor/*/msg/*.msg) msg_defs/CMakeLists.txt msg_defs/package.xml
 KERNEL_SOURCES := $(wildcard gem_core/kernels/*.cpp gem_core/kernels/*.py)
@@ -64,7 +66,7 @@ kernels: $(STAMPS)/kernels
 
 # The sample bag (one synthetic scene, regenerated deterministically; not committed).
 SAMPLE_BAG := bags/sample/synth_sample
-$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/build bags/make_sample.py bags/convert_nuscenes.py bags/bag_writer.py
+$(SAMPLE_BAG)/metadata.yaml: $(STAMPS)/deps bags/make_sample.py bags/convert_nuscenes.py bags/bag_writer.py
 	$(PY) -m bags.make_sample --out $(SAMPLE_BAG)
 
 sample: $(SAMPLE_BAG)/metadata.yaml

@@ -95,7 +95,9 @@ def test_damaged_bag_gives_one_line_naming_it(tmp_path: Path, how: str) -> None:
     assert replay.returncode == 1, replay
     line = error_line(replay, "gem-replay")
     assert str(bag) in line and ("truncated or corrupt" in line), line
-    infer = run_tool("bags.infer", str(bag), "--out", str(tmp_path / "out"), "--max-inferences", "1", "--quiet")
+    # the PyTorch encoder: no ONNX export at start (the default on CPUs without AMX), which is not what is tested
+    infer = run_tool("bags.infer", str(bag), "--out", str(tmp_path / "out"), "--max-inferences", "1", "--quiet",
+                     "--encoder-runtime", "torch")
     assert infer.returncode == 1, infer
     line = error_line(infer, "gem-bag-infer")
     assert str(bag) in line and "truncated or corrupt" in line, line

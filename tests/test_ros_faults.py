@@ -19,8 +19,8 @@ from nav_msgs.msg import Path
 from gem_core.ingest.sync import NS
 from gem_core.backbone import encoder_inference_dtype
 from gem_core.ort_encoder import choose_encoder_runtime
-from gem_tools.harness import (TINY_MODEL_ARGS, GraphProbe, NodeProcess, SyntheticCameras, diagnostic_values,
-                             private_domain_id)
+from gem_tools.harness import (TINY_MODEL_DEFAULT_RUNTIME_ARGS, GraphProbe, NodeProcess, SyntheticCameras,
+                               diagnostic_values, private_domain_id)
 from gem_ros.topics import CAMERA_NAMES
 
 T0 = 500 * NS
@@ -68,7 +68,7 @@ class Graph:
 @pytest.fixture(scope="module")
 def graph():
     domain = private_domain_id()
-    args = (*TINY_MODEL_ARGS, "-p", "diagnostics_period:=0.3", "-p", "camera_timeout:=0.8")
+    args = (*TINY_MODEL_DEFAULT_RUNTIME_ARGS, "-p", "diagnostics_period:=0.3", "-p", "camera_timeout:=0.8")
     with NodeProcess(domain, args) as node, GraphProbe(domain) as probe:
         probe.subscribe(Path, "/gem_node/plan")
         probe.subscribe_diagnostics()

@@ -33,8 +33,10 @@ LIDAR = "/lidar_top/points"
 T0 = 700 * NS
 HALF = NS // 2
 MOUNT_XYZ, MOUNT_YAW = (0.94, 0.0, 1.84), -math.pi / 2   # nuScenes LIDAR_TOP on base_link
+# network_runtime: the node's default, torchscript, which a LiDAR-initialised model falls back from (checked)
 NODE_ARGS = (*TINY_MODEL_ARGS, "-p", "preset:=SMALL_LIDAR", "-p", f"lidar_topic:={LIDAR}",
-             "-p", "diagnostics_period:=0.3", "-p", "max_world_age:=600.0", "-p", "publish_markers:=false")
+             "-p", "diagnostics_period:=0.3", "-p", "max_world_age:=600.0", "-p", "publish_markers:=false",
+             "-p", "network_runtime:=torchscript")
 
 
 def _mount() -> np.ndarray:
