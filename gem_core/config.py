@@ -217,6 +217,9 @@ class TrainConfig:
                              f"got {self.class_weights}")
         if not self.deep_supervision_weight >= 0:
             raise ValueError(f"TrainConfig.deep_supervision_weight must be >= 0, got {self.deep_supervision_weight}")
+        for name in ("ce_weight", "lovasz_weight", "plan_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not self.depth_weight >= 0:
             raise ValueError(f"TrainConfig.depth_weight must be >= 0, got {self.depth_weight}")
         if not self.saturation_weight >= 0 or not self.saturation_margin > 0:

@@ -625,6 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lovasz-max-voxels", type=int, metavar="N",
                    help="Lovász on a uniform random subset of at most N supervised voxels per step "
                         "(TrainConfig.lovasz_max_voxels; 0 = all): its sort dominates a step on the 0.4 m grid")
+    p.add_argument("--ce-weight", type=float, metavar="W",
+                   help="weight of the cross-entropy term (TrainConfig.ce_weight, the paper's 6.0)")
+    p.add_argument("--lovasz-weight", type=float, metavar="W",
+                   help="weight of the Lovász term (TrainConfig.lovasz_weight, the paper's 1.0)")
     p.add_argument("--depth-weight", type=float, metavar="W",
                    help="weight of the LiDAR depth loss of a model with a depth head (TrainConfig.depth_weight)")
     p.add_argument("--saturation-weight", type=float, metavar="W",
@@ -695,6 +699,9 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         train_over["supervise_present"] = False
     if getattr(args, "lovasz_max_voxels", None) is not None:
         train_over["lovasz_max_voxels"] = args.lovasz_max_voxels
+    for name in ("ce_weight", "lovasz_weight"):
+        if getattr(args, name, None) is not None:
+            train_over[name] = getattr(args, name)
     if getattr(args, "depth_weight", None) is not None:
         train_over["depth_weight"] = args.depth_weight
     for field_name in ("saturation_weight", "saturation_margin", "gate_lr_scale"):

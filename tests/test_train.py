@@ -305,3 +305,15 @@ def test_the_saturation_leash_enters_the_training_loss(synth_root, tmp_path):
         assert r["saturation"] > 0   # the fresh scale head starts at z ≈ -1.5, beyond a 0.5 margin
         expected = 6.0 * r["ce"] + r["lovasz"] + r["plan"] + 0.5 * r["saturation"]
         assert r["total"] == pytest.approx(expected, rel=1e-4)
+
+
+def test_loss_weights_from_the_command_line() -> None:
+    """--ce-weight / --lovasz-weight set TrainConfig's weights (default the paper's 6 / 1); negatives are refused."""
+    args = build_parser().parse_args(["--data", "x", "--ce-weight", "3", "--lovasz-weight", "2.5"])
+    tc = configs_from_args(args)[1]
+    assert (tc.ce_weight, tc.lovasz_weight, tc.plan_weight) == (3.0, 2.5, 1.0)
+    default = configs_from_args(build_parser().parse_args(["--data", "x"]))[1]
+    assert (default.ce_weight, default.lovasz_weight) == (6.0, 1.0)
+    for name in ("ce_weight", "lovasz_weight", "plan_weight"):
+        with pytest.raises(ValueError, match=name):
+            TrainConfig(**{name: -1.0})
