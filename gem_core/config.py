@@ -191,6 +191,7 @@ class TrainConfig:
     supervise_present: bool = True
     # Deep supervision: the worlds of the earlier refiner blocks get the same occupancy loss (weighted
     # ``deep_supervision_weight`` each; GaussianFormer / SparseBEV style). The plan reads the last block only.
+    # Off by default: measured worse at the same budget (held-out car IoU at 1 s 7.1 vs 8.2 %; models/MODEL_CARD.md).
     deep_supervision: bool = False
     deep_supervision_weight: float = 1.0
     # Lovász on at most this many supervised voxels, drawn uniformly at random each step (0 = all of them).
