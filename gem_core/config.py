@@ -216,13 +216,9 @@ class TrainConfig:
         if self.class_weights and (len(self.class_weights) != 18 or min(self.class_weights) <= 0):
             raise ValueError(f"TrainConfig.class_weights must be 18 positive values (or empty), "
                              f"got {self.class_weights}")
-        if not self.deep_supervision_weight >= 0:
-            raise ValueError(f"TrainConfig.deep_supervision_weight must be >= 0, got {self.deep_supervision_weight}")
-        for name in ("ce_weight", "lovasz_weight", "plan_weight"):
+        for name in ("ce_weight", "lovasz_weight", "plan_weight", "deep_supervision_weight", "depth_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not self.depth_weight >= 0:
-            raise ValueError(f"TrainConfig.depth_weight must be >= 0, got {self.depth_weight}")
         if not self.saturation_weight >= 0 or not self.saturation_margin > 0:
             raise ValueError(f"TrainConfig.saturation_weight must be >= 0 and saturation_margin > 0, got "
                              f"{self.saturation_weight} / {self.saturation_margin}")
