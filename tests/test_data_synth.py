@@ -154,6 +154,22 @@ def test_same_seed_gives_identical_labels(tmp_path, dataset_root):
     assert not np.array_equal(other, load_labels(a[0]).semantics)
 
 
+def test_keyframes_do_not_depend_on_the_camera_rate(tmp_path, dataset_root):
+    """A keyframe-rate-only dataset (camera_hz = keyframe_hz, no sweeps) holds the same keyframe images, LiDAR and
+    labels as the 4 Hz one: what the held-out scoring scenes rely on to skip rendering sweeps."""
+    from dataclasses import replace
+
+    out = generate_dataset(tmp_path / "keyframes", 1, seed=5, config=replace(TINY, camera_hz=2.0), workers=1,
+                           progress=False)
+    assert not [p for p in (out / "sweeps").rglob("*") if p.is_file()]
+    for folder in ("samples", "gts"):
+        a = sorted(p for p in (dataset_root / folder).rglob("*") if p.is_file())
+        b = sorted(p for p in (out / folder).rglob("*") if p.is_file())
+        assert [p.relative_to(dataset_root) for p in a] == [p.relative_to(out) for p in b] and a
+        for pa, pb in zip(a, b):
+            assert pa.read_bytes() == pb.read_bytes(), pa.relative_to(dataset_root)
+
+
 def test_existing_output_is_not_clobbered(tmp_path):
     out = tmp_path / "x"
     out.mkdir()
