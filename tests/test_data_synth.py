@@ -1,6 +1,7 @@
 """gem-synth: the generated dataset reads back, its ground truth is consistent and deterministic."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -157,10 +158,8 @@ def test_same_seed_gives_identical_labels(tmp_path, dataset_root):
 def test_keyframes_do_not_depend_on_the_camera_rate(tmp_path, dataset_root):
     """A keyframe-rate-only dataset (camera_hz = keyframe_hz, no sweeps) holds the same keyframe images, LiDAR and
     labels as the 4 Hz one: what the held-out scoring scenes rely on to skip rendering sweeps."""
-    from dataclasses import replace
-
-    out = generate_dataset(tmp_path / "keyframes", 1, seed=5, config=replace(TINY, camera_hz=2.0), workers=1,
-                           progress=False)
+    keyframes_only = replace(TINY, camera_hz=TINY.keyframe_hz)
+    out = generate_dataset(tmp_path / "keyframes", 1, seed=5, config=keyframes_only, workers=1, progress=False)
     assert not [p for p in (out / "sweeps").rglob("*") if p.is_file()]
     for folder in ("samples", "gts"):
         a = sorted(p for p in (dataset_root / folder).rglob("*") if p.is_file())

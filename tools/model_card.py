@@ -35,14 +35,15 @@ HELDOUT_SCENE = {"seed": 7, "duration": 8.0, "image_size": [128, 224]}
 def generate_heldout_scene(out: Path) -> Path:
     """Generate the fixed held-out scene (deterministic) into ``out``; returns the dataset root."""
     from gem_core import synth_cli
+    from gem_core.data.synth import SynthConfig
 
-    # Keyframes only (--camera-hz 2 = the keyframe rate): scoring reads no sweeps, and a keyframe's images, LiDAR
+    # Keyframes only (the camera rate = the keyframe rate): scoring reads no sweeps, and a keyframe's images, LiDAR
     # and labels do not depend on the camera rate (each keyframe draws from its own seeded generator), so the scene
     # scores exactly as the 12 Hz one did, for ~40 % less rendering.
     rc = synth_cli.main(["--scenes", "1", "--out", str(out), "--seed", str(HELDOUT_SCENE["seed"]),
                          "--duration", str(HELDOUT_SCENE["duration"]), "--image-size",
-                         *map(str, HELDOUT_SCENE["image_size"]), "--camera-hz", "2", "--workers", "1",
-                         "--no-progress"])
+                         *map(str, HELDOUT_SCENE["image_size"]), "--camera-hz", str(SynthConfig().keyframe_hz),
+                         "--workers", "1", "--no-progress"])
     if rc:
         raise RuntimeError(f"gem-synth failed with exit code {rc}")
     return out
