@@ -699,9 +699,8 @@ def configs_from_args(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfi
         train_over["supervise_present"] = False
     if getattr(args, "lovasz_max_voxels", None) is not None:
         train_over["lovasz_max_voxels"] = args.lovasz_max_voxels
-    if getattr(args, "depth_weight", None) is not None:
-        train_over["depth_weight"] = args.depth_weight
-    for field_name in ("ce_weight", "lovasz_weight", "saturation_weight", "saturation_margin", "gate_lr_scale"):
+    for field_name in ("ce_weight", "lovasz_weight", "depth_weight", "saturation_weight", "saturation_margin",
+                       "gate_lr_scale"):
         if getattr(args, field_name, None) is not None:
             train_over[field_name] = getattr(args, field_name)
     if getattr(args, "deep_supervision", False):
