@@ -172,13 +172,8 @@ class GemNode(Node):
         for cam, topic in enumerate(self.p.camera_info_topics):
             self.create_subscription(CameraInfo, topic, lambda msg, cam=cam: self._on_camera_info(cam, msg),
                                      qos_profile_sensor_data, callback_group=inputs)
-        # Odometry: sensor-data QoS (best effort, so any publisher matches) but a deeper queue than its 5: at 50-100 Hz
-        # five samples are 0.05-0.1 s, and an executor busy that long (a loaded CPU) lost the pose a keyframe needed
-        # (NO_ODOMETRY). 100 tiny messages keep 1-2 s.
-        odom_qos = QoSProfile(depth=100, history=qos_profile_sensor_data.history,
-                              reliability=qos_profile_sensor_data.reliability,
-                              durability=qos_profile_sensor_data.durability)
-        self.create_subscription(Odometry, self.p.odom_topic, self._on_odom, odom_qos, callback_group=inputs)
+        self.create_subscription(Odometry, self.p.odom_topic, self._on_odom, qos_profile_sensor_data,
+                                 callback_group=inputs)
         if self.use_lidar:
             self.create_subscription(PointCloud2, self.p.lidar_topic, self._on_lidar, qos_profile_sensor_data,
                                      callback_group=inputs)
