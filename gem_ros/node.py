@@ -140,7 +140,7 @@ class GemNode(Node):
             num_cameras=n, frame_dt=self.cfg.frame_dt, num_history=self.cfg.num_history,
             keyframe_period=1.0 / self.p.keyframe_rate, keyframes_only=self.p.inference_trigger == "keyframe",
             sync_tolerance=self.p.sync_tolerance, history_length=self.p.history_length,
-            history_tolerance=self.p.history_tolerance, odom_tolerance=self.p.odom_tolerance,
+            history_tolerance=self.p.history_tolerance, odom_tolerance=self.p.odom_tolerance, odom_wait=self.p.odom_wait,
             time_jump_threshold=self.p.time_jump_threshold, lidar_tolerance=self.p.lidar_tolerance,
             odom_limits=OdometryLimits(self.p.odom_max_position, self.p.odom_max_speed, self.p.odom_max_yaw_rate,
                                        self.p.odom_relocalise_after)),
@@ -164,14 +164,9 @@ class GemNode(Node):
         inputs = MutuallyExclusiveCallbackGroup()
         services = MutuallyExclusiveCallbackGroup()
         timers = MutuallyExclusiveCallbackGroup()
-        raw = self.p.image_transport == "raw"
-        for cam, topic in enumerate(self.p.camera_topics):
-            self.create_subscription(Image if raw else CompressedImage, topic,
-                                     lambda msg, cam=cam: self._on_image(cam, msg), qos_profile_sensor_data,
-                                     callback_group=inputs)
-        for cam, topic in enumerate(self.p.camera_info_topics):
-            self.create_subscription(CameraInfo, topic, lambda msg, cam=cam: self._on_camera_info(cam, msg),
-                                     qos_profile_sensor_data, callback_group=inputs)
+        # Subscriptions in priority order: rclpy's executor serves the ready ones of a callback group in the
+        # order they were created, so on a saturated CPU the last ones starve. Odometry (one message per
+        # frame), the LiDAR, /tf_static and the calibrations first: a frame's pose never lags behind its images.
         self.create_subscription(Odometry, self.p.odom_topic, self._on_odom, qos_profile_sensor_data,
                                  callback_group=inputs)
         if self.use_lidar:
@@ -184,6 +179,15 @@ class GemNode(Node):
             self.create_subscription(TFMessage, "/tf_static", self._on_tf_static, latched, callback_group=inputs)
         else:
             log.info("tf2_msgs is not installed: camera extrinsics come from parameter 'camera_extrinsics'")
+
+        raw = self.p.image_transport == "raw"
+        for cam, topic in enumerate(self.p.camera_info_topics):
+            self.create_subscription(CameraInfo, topic, lambda msg, cam=cam: self._on_camera_info(cam, msg),
+                                     qos_profile_sensor_data, callback_group=inputs)
+        for cam, topic in enumerate(self.p.camera_topics):
+            self.create_subscription(Image if raw else CompressedImage, topic,
+                                     lambda msg, cam=cam: self._on_image(cam, msg), qos_profile_sensor_data,
+                                     callback_group=inputs)
 
         out_qos = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self.cloud_pubs = [self.create_publisher(PointCloud2, f"~/occupancy/{horizon_topic_suffix(h)}", out_qos)

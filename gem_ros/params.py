@@ -102,6 +102,10 @@ class NodeParams:
     odom_topic: str = _param(ODOM_TOPIC, "nav_msgs/Odometry topic: pose of base_frame in the odom frame.")
     odom_tolerance: float = _param(
         FeedConfig.odom_tolerance, "s: the odometry sample nearest to a frame's stamp must be at most this far away.")
+    odom_wait: float = _param(
+        FeedConfig.odom_wait, "s: a frame waits for an odometry sample stamped at or after it (a keyframe for its "
+        "LiDAR cloud too) until a frame this much younger is complete; then it takes the nearest sample there is "
+        "(no_odometry without one). Bounds the frames held, not the latency.")
     odom_max_position: float = _param(
         OdometryLimits.max_position, "m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible).")
     odom_max_speed: float = _param(
@@ -398,7 +402,7 @@ def validate(values: dict[str, object]) -> NodeParams:
         choose_encoder_runtime(str(v["encoder_runtime"]), device, encoder_dtype)
     except ValueError as exc:
         raise ParameterError(f"parameter 'encoder_runtime': {exc}") from None
-    for key in ("odom_tolerance", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
+    for key in ("odom_tolerance", "odom_wait", "keyframe_rate", "inference_rate", "sync_tolerance", "history_length",
                 "history_tolerance", "query_timeout", "camera_timeout", "time_jump_threshold", "diagnostics_period",
                 "odom_max_position", "odom_max_speed", "odom_max_yaw_rate", "odom_relocalise_after",
                 "max_world_age", "max_output_latency", "diagnostics_window", "lidar_tolerance"):

@@ -24,8 +24,11 @@ Rules (the node's; its parameters of the same names, :class:`FeedConfig`):
     bag) resets everything (TIME_JUMP_BACK, ``resets``); other stamps that go backwards are OUT_OF_ORDER;
   * odometry: the gate drops implausible samples (ODOM_IMPLAUSIBLE); a jump that persists is a
     relocalisation and resets everything, so that no forecast mixes poses across it;
-  * pose: a frame takes the odometry sample nearest its stamp once a sample at or after it arrived (or
-    after ``max_pending`` younger frames waited); none within ``odom_tolerance`` -> NO_ODOMETRY;
+  * pose: a frame takes the odometry sample nearest its stamp once a sample at or after it arrived, or once
+    a frame ``odom_wait`` s younger is synchronised (the odometry lags or stopped); none within
+    ``odom_tolerance`` -> NO_ODOMETRY. The wait is in stamps, not frames: a node whose odometry callbacks
+    fall behind its camera callbacks on a loaded CPU still poses every frame with the sample gem-bag-infer
+    gives it;
   * keyframes: with ``keyframes_only`` a frame enters the history when it is at least ``keyframe_period -
     sync_tolerance`` after the last kept one; else every posed frame does;
   * each history (T frames, ``frame_dt`` apart, newest last) is handed out once;
@@ -33,8 +36,8 @@ Rules (the node's; its parameters of the same names, :class:`FeedConfig`):
     (:meth:`KeyframeFeed.add_lidar`; :mod:`gem_core.ingest.lidar` reads them); the ``lidar_clouds`` newest by
     stamp are kept, and :meth:`KeyframeFeed.lidar_for` gives a forecast the one nearest its newest frame's
     stamp within ``lidar_tolerance``, moved into the ego frame at that stamp by the odometry. So that the
-    nearest cloud is there to choose, a keyframe also waits (as for its odometry, at most ``max_pending``
-    frames) for a cloud stamped at or after it while the LiDAR is live (its newest cloud at most
+    nearest cloud is there to choose, a keyframe also waits (as for its odometry, at most ``odom_wait``)
+    for a cloud stamped at or after it while the LiDAR is live (its newest cloud at most
     ``frame_dt`` older than the frame); a node that never adds a cloud never waits. A reset forgets the
     clouds too.
 
@@ -73,7 +76,9 @@ class FeedConfig:
         odom_tolerance: s, how near an odometry sample must be to a frame.
         time_jump_threshold: s back that counts as a time jump (a looped bag) rather than out of order.
         odom_limits: the odometry gate's plausibility limits.
-        max_pending: synchronised frames that may wait for a later odometry sample.
+        odom_wait: s: how much younger a synchronised frame may be before an older one stops waiting for an
+            odometry sample (and a keyframe for a LiDAR cloud) stamped at or after it. A bound on the frames held
+            (12 at 12 Hz), not a latency: a frame is posed as soon as its sample arrives.
         lidar_tolerance: s, how near a LiDAR cloud's stamp must be to a forecast's newest frame to start its
             anchors (LiDAR-initialised models only).
         lidar_clouds: LiDAR clouds kept (the newest by stamp).
@@ -90,7 +95,7 @@ class FeedConfig:
     odom_tolerance: float = 0.25
     time_jump_threshold: float = 1.0
     odom_limits: OdometryLimits = field(default_factory=OdometryLimits)
-    max_pending: int = 3
+    odom_wait: float = 1.0
     lidar_tolerance: float = 0.1
     lidar_clouds: int = 4
 
@@ -98,6 +103,8 @@ class FeedConfig:
         if self.keyframe_period <= self.sync_tolerance:
             raise ValueError(f"FeedConfig: keyframe_period {self.keyframe_period} s must exceed sync_tolerance "
                              f"{self.sync_tolerance} s")
+        if not self.odom_wait >= 0:
+            raise ValueError(f"FeedConfig: odom_wait must be >= 0 s, got {self.odom_wait}")
 
 
 @dataclass
@@ -144,6 +151,7 @@ class KeyframeFeed:
         self.last_inferred_ns: int | None = None
         self._keyframe_spacing_ns = (cfg.keyframe_period - cfg.sync_tolerance) * NS
         self._time_jump_ns = cfg.time_jump_threshold * NS
+        self._odom_wait_ns = cfg.odom_wait * NS
         self._on_reject = on_reject
         self._on_reset = on_reset
 
@@ -219,7 +227,7 @@ class KeyframeFeed:
         while self.pending:
             frame = self.pending[0]
             decided = newest is not None and newest >= frame.stamp_ns and self._lidar_decided(frame)
-            if not decided and len(self.pending) <= self.cfg.max_pending:
+            if not decided and self.pending[-1].stamp_ns - frame.stamp_ns <= self._odom_wait_ns:
                 break
             self.pending.pop(0)
             pose = self.poses.nearest(frame.stamp_ns, self.cfg.odom_tolerance)

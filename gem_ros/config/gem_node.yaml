@@ -49,6 +49,10 @@ gem_node:
     odom_topic: /odom
     # s: the odometry sample nearest to a frame's stamp must be at most this far away.
     odom_tolerance: 0.25
+    # s: a frame waits for an odometry sample stamped at or after it (a keyframe for its LiDAR cloud too)
+    # until a frame this much younger is complete; then it takes the nearest sample there is (no_odometry
+    # without one). Bounds the frames held, not the latency.
+    odom_wait: 1.0
     # m: odometry with |x|, |y| or |z| above this is rejected (odom_implausible).
     odom_max_position: 1000000.0
     # m/s: odometry implying a faster motion since the last accepted pose is rejected (odom_implausible; a
