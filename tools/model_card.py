@@ -5,11 +5,13 @@
 
 Scores (gem-eval, camera mask on) on the held-out ("val") scenes of the training dataset for: the shipped
 model; the same model with motion off; the unified-velocity variant (when given); copy-last-GT. With
-``--heldout DATA`` also on a gem-synth dataset of a seed never trained on (split all), and checks the
-targets of issue "GEM learns the moving world" there: car IoU at 1 s >= 10 %, dynamic-class mean IoU
->= 1.5 x copy-last at 2 s and 3 s, mIoU Avg >= 18 %, above motion-off on the dynamic classes at every
-horizon. Every row also reports the present (t = 0, the model's ceiling). Also scores the fixed held-out
-scene that tests/test_shipped_model.py regenerates with gem-synth, so that the test can check the claim.
+``--heldout DATA`` also on a gem-synth dataset of a seed never trained on (split all), and checks the targets
+of issue "GEM learns the moving world" there: car IoU at 1 s >= 10 %, dynamic-class mean IoU >= 1.5 x
+copy-last at 2 s and 3 s, mIoU Avg >= 18 %, above motion-off on the dynamic classes at every horizon;
+``--heldout`` repeated scores each seed and all of them pooled (one confusion matrix per row over every
+held-out sample: two 2-scene seeds differ by as much as the levers measured). Every row also reports the
+present (t = 0, the model's ceiling). Also scores the fixed held-out scene that tests/test_shipped_model.py
+regenerates with gem-synth, so that the test can check the claim.
 Prints the tables in the layout of the paper's Tables 1 and 2.
 """
 
@@ -49,9 +51,11 @@ def generate_heldout_scene(out: Path) -> Path:
     return out
 
 
-def score(model, data: str, split: str, baseline: str = "none", method: str = "", stride: int = 1) -> dict:
+def score(model, data: str, split: str, baseline: str = "none", method: str = "", stride: int = 1,
+          keep_confusion: bool = False):
     """gem-eval scores (camera mask on) of ``model`` over every ``stride``-th sample of a split (with the
-    LiDAR clouds a LiDAR-initialised model starts from)."""
+    LiDAR clouds a LiDAR-initialised model starts from); with ``keep_confusion`` (scores, the occupancy
+    confusion matrices [steps, C, C]) so that several datasets can be pooled."""
     from torch.utils.data import Subset
 
     dataset = build_dataset(RunOptions(data=data, version="v1.0-synth", split=split),
@@ -63,7 +67,20 @@ def score(model, data: str, split: str, baseline: str = "none", method: str = ""
     out = report.to_dict()
     out["dynamic"] = dynamic_scores(report.occupancy.confusion)
     out["car_iou_per_step"] = car_iou_per_step(report.occupancy.confusion)
-    return out
+    return (out, report.occupancy.confusion.clone()) if keep_confusion else out
+
+
+def pooled_scores(confusion: torch.Tensor) -> dict:
+    """The targets' figures from a confusion matrix [steps, C, C] summed over datasets (gem-eval's definitions:
+    mIoU and geometry IoU per step, at 1 / 2 / 3 s and their mean), dynamic IoU and car IoU per step."""
+    from gem_core.metrics import at_horizons, geometry_iou, mean_iou
+
+    steps = range(confusion.shape[0])
+    miou = at_horizons([mean_iou(confusion[k]) for k in steps])
+    iou = at_horizons([geometry_iou(confusion[k]) for k in steps])
+    return {"dynamic": dynamic_scores(confusion), "car_iou_per_step": car_iou_per_step(confusion),
+            "occupancy": {key: {"1s": h.s1, "2s": h.s2, "3s": h.s3, "avg": h.avg}
+                          for key, h in (("miou", miou), ("iou", iou))}}
 
 
 def car_iou_per_step(confusion: torch.Tensor) -> list[float]:
@@ -129,8 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="JSON file for the card's claims")
     p.add_argument("--stride", type=int, default=1, help="score every N-th held-out sample (default all)")
     p.add_argument("--skip-fixed", action="store_true", help="only the held-out table (keep the fixed-scene claim)")
-    p.add_argument("--heldout", help="a gem-synth dataset of a seed never trained on (scored whole, targets checked)")
-    p.add_argument("--heldout-note", help="how --heldout was made (stored in the card)")
+    p.add_argument("--heldout", action="append", default=[],
+                   help="a gem-synth dataset of a seed never trained on (scored whole, targets checked); repeat it "
+                        "for more seeds (the first is the card's table; all of them are also pooled)")
+    p.add_argument("--heldout-note", action="append", default=[],
+                   help="how each --heldout was made (stored in the card), in the same order")
     p.add_argument("--name", default="GEM SMALL (shipped)", help="the model's row name")
     p.add_argument("--any-preset", action="store_true",
                    help="accept a checkpoint of another configuration than SMALL (e.g. SMALL_LIDAR)")
@@ -159,17 +179,38 @@ def main(argv: list[str] | None = None) -> int:
     card["heldout_val_targets"] = target_check({"GEM": rows[name], "motion off": rows["motion off"],
                                                 "copy last GT": rows["copy last GT"]})
     print(f"targets on the val scenes: {card['heldout_val_targets']}")
-    if args.heldout:
-        seed_rows = {
-            "GEM": score(model, args.heldout, "all", method=name),
-            "motion off": score(model, args.heldout, "all", "motion-off", method="motion off"),
-            "copy last GT": score(None, args.heldout, "all", "copy-last", method="copy last GT"),
+    if len(args.heldout_note) > len(args.heldout):
+        p.error("more --heldout-note than --heldout")
+    seeds, pooled = [], None
+    for i, data in enumerate(args.heldout):
+        reports = {
+            "GEM": score(model, data, "all", method=name, keep_confusion=True),
+            "motion off": score(model, data, "all", "motion-off", method="motion off", keep_confusion=True),
+            "copy last GT": score(None, data, "all", "copy-last", method="copy last GT", keep_confusion=True),
         }
-        print(f"== held-out seed dataset {args.heldout} ==")
+        seed_rows = {k: v for k, (v, _) in reports.items()}
+        print(f"== held-out seed dataset {data} ==")
         print_rows(seed_rows)
-        card["heldout_seed"] = {"data": args.heldout_note or args.heldout, "rows": seed_rows,
-                                "targets": target_check(seed_rows)}
-        print(f"targets on the held-out seed: {card['heldout_seed']['targets']}")
+        note = args.heldout_note[i] if i < len(args.heldout_note) else data
+        seeds.append({"data": note, "rows": seed_rows, "targets": target_check(seed_rows)})
+        print(f"targets on the held-out seed: {seeds[-1]['targets']}")
+        confusions = {k: c for k, (_, c) in reports.items()}
+        pooled = confusions if pooled is None else {k: pooled[k] + c for k, c in confusions.items()}
+    if seeds:
+        card["heldout_seed"] = seeds[0]
+        card.pop("heldout_seeds_pooled", None)
+        card["heldout_seeds"] = seeds[1:]
+        if len(seeds) > 1:  # every held-out sample of every seed in one confusion matrix per row
+            rows = {k: pooled_scores(c) for k, c in pooled.items()}
+            card["heldout_seeds_pooled"] = {"data": [s["data"] for s in seeds], "rows": rows,
+                                            "targets": target_check(rows)}
+            print("== all held-out seeds pooled: dynamic mean IoU %; car IoU % ==")
+            for key, r in rows.items():
+                print(f"  {key:<22} dynamic " + " / ".join(f"{100 * (r['dynamic'][h] or 0):.2f}" for h in ("1s", "2s", "3s"))
+                      + f"   car 1 s {100 * r['car_iou_per_step'][1]:.2f}"
+                      + f"   mIoU Avg {100 * r['occupancy']['miou']['avg']:.2f}"
+                      + f"   IoU Avg {100 * r['occupancy']['iou']['avg']:.2f}")
+            print(f"targets on the pooled held-out seeds: {card['heldout_seeds_pooled']['targets']}")
     if not args.skip_fixed:
         with tempfile.TemporaryDirectory() as tmp:
             heldout = generate_heldout_scene(Path(tmp) / "heldout")
