@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     if seeds:
         card["heldout_seed"] = seeds[0]
         card.pop("heldout_seeds_pooled", None)
-        card["heldout_seeds"] = seeds[1:]
+        card["heldout_other_seeds"] = seeds[1:]  # the first is "heldout_seed"
         if len(seeds) > 1:  # every held-out sample of every seed in one confusion matrix per row
             rows = {k: pooled_scores(c) for k, c in pooled.items()}
             card["heldout_seeds_pooled"] = {"data": [s["data"] for s in seeds], "rows": rows,
