@@ -54,8 +54,8 @@ def generate_heldout_scene(out: Path) -> Path:
 def score(model, data: str, split: str, baseline: str = "none", method: str = "", stride: int = 1,
           keep_confusion: bool = False):
     """gem-eval scores (camera mask on) of ``model`` over every ``stride``-th sample of a split (with the
-    LiDAR clouds a LiDAR-initialised model starts from); with ``keep_confusion`` (scores, the occupancy
-    confusion matrices [steps, C, C]) so that several datasets can be pooled."""
+    LiDAR clouds a LiDAR-initialised model starts from); with ``keep_confusion`` (scores, the report's
+    :class:`~gem_core.metrics.OccupancyMetrics`) so that several datasets can be pooled (its ``merge``)."""
     from torch.utils.data import Subset
 
     dataset = build_dataset(RunOptions(data=data, version="v1.0-synth", split=split),
@@ -67,20 +67,15 @@ def score(model, data: str, split: str, baseline: str = "none", method: str = ""
     out = report.to_dict()
     out["dynamic"] = dynamic_scores(report.occupancy.confusion)
     out["car_iou_per_step"] = car_iou_per_step(report.occupancy.confusion)
-    return (out, report.occupancy.confusion.clone()) if keep_confusion else out
+    return (out, report.occupancy) if keep_confusion else out
 
 
-def pooled_scores(confusion: torch.Tensor) -> dict:
-    """The targets' figures from a confusion matrix [steps, C, C] summed over datasets (gem-eval's definitions:
-    mIoU and geometry IoU per step, at 1 / 2 / 3 s and their mean), dynamic IoU and car IoU per step."""
-    from gem_core.metrics import at_horizons, geometry_iou, mean_iou
-
-    steps = range(confusion.shape[0])
-    miou = at_horizons([mean_iou(confusion[k]) for k in steps])
-    iou = at_horizons([geometry_iou(confusion[k]) for k in steps])
-    return {"dynamic": dynamic_scores(confusion), "car_iou_per_step": car_iou_per_step(confusion),
+def pooled_scores(metrics) -> dict:
+    """The targets' figures of an :class:`~gem_core.metrics.OccupancyMetrics` merged over datasets: mIoU and
+    geometry IoU at 1 / 2 / 3 s and Avg (gem-eval's), dynamic IoU and car IoU per step."""
+    return {"dynamic": dynamic_scores(metrics.confusion), "car_iou_per_step": car_iou_per_step(metrics.confusion),
             "occupancy": {key: {"1s": h.s1, "2s": h.s2, "3s": h.s3, "avg": h.avg}
-                          for key, h in (("miou", miou), ("iou", iou))}}
+                          for key, h in (("miou", metrics.miou()), ("iou", metrics.iou()))}}
 
 
 def car_iou_per_step(confusion: torch.Tensor) -> list[float]:
@@ -194,19 +189,23 @@ def main(argv: list[str] | None = None) -> int:
         note = args.heldout_note[i] if i < len(args.heldout_note) else data
         seeds.append({"data": note, "rows": seed_rows, "targets": target_check(seed_rows)})
         print(f"targets on the held-out seed: {seeds[-1]['targets']}")
-        confusions = {k: c for k, (_, c) in reports.items()}
-        pooled = confusions if pooled is None else {k: pooled[k] + c for k, c in confusions.items()}
+        if pooled is None:
+            pooled = {k: m for k, (_, m) in reports.items()}
+        else:
+            for k, (_, m) in reports.items():
+                pooled[k].merge(m)
     if seeds:
         card["heldout_seed"] = seeds[0]
         card.pop("heldout_seeds_pooled", None)
         card["heldout_other_seeds"] = seeds[1:]  # the first is "heldout_seed"
         if len(seeds) > 1:  # every held-out sample of every seed in one confusion matrix per row
-            rows = {k: pooled_scores(c) for k, c in pooled.items()}
+            rows = {k: pooled_scores(m) for k, m in pooled.items()}
             card["heldout_seeds_pooled"] = {"data": [s["data"] for s in seeds], "rows": rows,
                                             "targets": target_check(rows)}
             print("== all held-out seeds pooled: dynamic mean IoU %; car IoU % ==")
             for key, r in rows.items():
-                print(f"  {key:<22} dynamic " + " / ".join(f"{100 * (r['dynamic'][h] or 0):.2f}" for h in ("1s", "2s", "3s"))
+                dyn = " / ".join(f"{100 * (r['dynamic'][h] or 0):.2f}" for h in ("1s", "2s", "3s"))
+                print(f"  {key:<22} dynamic {dyn}"
                       + f"   car 1 s {100 * r['car_iou_per_step'][1]:.2f}"
                       + f"   mIoU Avg {100 * r['occupancy']['miou']['avg']:.2f}"
                       + f"   IoU Avg {100 * r['occupancy']['iou']['avg']:.2f}")

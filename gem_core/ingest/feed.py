@@ -78,7 +78,7 @@ class FeedConfig:
         odom_limits: the odometry gate's plausibility limits.
         odom_wait: s: how much younger a synchronised frame may be before an older one stops waiting for an
             odometry sample (and a keyframe for a LiDAR cloud) stamped at or after it. A bound on the frames held
-            (12 at 12 Hz), not a latency: a frame is posed as soon as its sample arrives.
+            (13 at 12 Hz), not a latency: a frame is posed as soon as its sample arrives.
         lidar_tolerance: s, how near a LiDAR cloud's stamp must be to a forecast's newest frame to start its
             anchors (LiDAR-initialised models only).
         lidar_clouds: LiDAR clouds kept (the newest by stamp).
