@@ -46,6 +46,34 @@ class CounterWindow:
         return {k: v - base.get(k, 0) for k, v in current.items() if v - base.get(k, 0) > 0}
 
 
+class LogThrottle:
+    """At most one log line per key (a rejection's source and reason) every ``period_s`` seconds.
+
+    rclpy's ``throttle_duration_sec`` throttles a logging *call site*: with one call site for every rejected
+    input, a flood of one kind (a camera's bad JPEGs) hid the first line of any other kind (a bad LiDAR cloud)
+    for the period. Keyed, each kind of fault is named as soon as it first happens. ROS-free: the node logs
+    when :meth:`ready` says so.
+
+    Args:
+        period_s: seconds between two lines of the same key (>= 0; 0 logs everything).
+    """
+
+    def __init__(self, period_s: float) -> None:
+        if not period_s >= 0:
+            raise ValueError(f"LogThrottle: period_s must be >= 0 s, got {period_s}")
+        self.period_s = float(period_s)
+        self._last: dict[object, float] = {}
+
+    def ready(self, key: object, now_s: float) -> bool:
+        """True (and the key's clock restarted) when ``key`` was never logged or last logged at least
+        ``period_s`` before ``now_s`` (monotonic seconds)."""
+        last = self._last.get(key)
+        if last is not None and now_s - last < self.period_s:
+            return False
+        self._last[key] = now_s
+        return True
+
+
 def pipeline_level(stale_cameras: list[str], num_cameras: int, recent_rejects: Mapping[str, int],
                    has_forecast: bool, window_s: float) -> tuple[int, str]:
     """(level, message) of the pipeline status.

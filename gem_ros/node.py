@@ -54,7 +54,7 @@ from gem_core.memory import release_freed_memory
 from gem_core.streaming import Forecast, OccupancyFrame, SourceCamera, StreamingEngine
 from gem_ros import conversions as conv
 from gem_ros.conversions import InputRejected, RejectReason
-from gem_ros.diagnostics import DiagnosticLimits, NodeDiagnostics, PipelineSnapshot, Status
+from gem_ros.diagnostics import DiagnosticLimits, LogThrottle, NodeDiagnostics, PipelineSnapshot, Status
 from gem_ros.param_declarations import declare_node_params
 from gem_ros.params import (NodeParams, ParameterError, apply_runtime_changes, is_shipped_config, lidar_notes,
                             model_config, output_grid, uses_lidar)
@@ -104,6 +104,7 @@ class GemNode(Node):
         n = self.cfg.num_cameras
         self.camera_names = [str(f) for f in self.p.camera_frames]                   # TF frames (optical)
         self.camera_labels = [f.removesuffix("_optical_frame") for f in self.camera_names]  # in logs, diagnostics
+        self._reject_log = LogThrottle(2.0)  # one line per (source, reason) every 2 s
         # One compute thread owns the model and runs every torch call of the node (gem_ros.worker); it builds
         # the engine first, and a bad checkpoint is raised here.
         self.lock = threading.Lock()
@@ -238,11 +239,12 @@ class GemNode(Node):
 
     # --- bookkeeping (the feed's callbacks; lock held) -------------------------------------------------
     def _log_reject(self, exc: InputRejected) -> None:
-        """Log (throttled) one rejected input the feed has counted."""
+        """Log one rejected input the feed has counted, throttled per source and reason (2 s)."""
         where = self.camera_labels[exc.camera] if exc.camera is not None else \
             "lidar" if exc.reason in _LIDAR_REJECTS else "odometry"
-        self.get_logger().warning(f"rejected input from {where}: {exc.reason.value}: {exc.detail} (total "
-                                  f"{exc.reason.value}: {self.feed.rejected[exc.reason]})", throttle_duration_sec=2.0)
+        if self._reject_log.ready((where, exc.reason), time.monotonic()):
+            self.get_logger().warning(f"rejected input from {where}: {exc.reason.value}: {exc.detail} (total "
+                                      f"{exc.reason.value}: {self.feed.rejected[exc.reason]})")
 
     def _on_reset(self, why: str) -> None:
         """The feed forgot every frame, pose and queued message (a time jump, a relocalisation)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from gem_ros.diagnostics import ERROR, OK, STALE, WARN, CounterWindow, pipeline_level, rate_level
+from gem_ros.diagnostics import ERROR, OK, STALE, WARN, CounterWindow, LogThrottle, pipeline_level, rate_level
 
 
 def test_counter_window_counts_only_the_last_window():
@@ -40,3 +40,17 @@ def test_rate_level():
     assert rate_level(10, 5.0, 2.0, True)[:2] == (OK, "forecasts at 2.00 Hz")
     assert rate_level(2, 5.0, 2.0, True)[0] == WARN
     assert rate_level(0, 5.0, 2.0, False)[0] == STALE
+
+
+def test_log_throttle_is_per_key():
+    """A flood of one rejection kind does not hide the first line of another (rclpy throttles per call site)."""
+    t = LogThrottle(2.0)
+    assert t.ready(("CAM_FRONT", "bad_image"), 0.0)
+    assert not t.ready(("CAM_FRONT", "bad_image"), 1.9)
+    assert t.ready(("lidar", "bad_point_cloud"), 1.0)      # another kind: named at once
+    assert t.ready(("CAM_BACK", "bad_image"), 1.0)         # another source
+    assert t.ready(("CAM_FRONT", "bad_image"), 2.0)        # the period over
+    assert not t.ready(("CAM_FRONT", "bad_image"), 3.9)
+    assert all(LogThrottle(0.0).ready("k", 0.0) for _ in range(3))
+    with pytest.raises(ValueError, match="period_s"):
+        LogThrottle(-1.0)
