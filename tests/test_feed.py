@@ -76,3 +76,41 @@ def test_frames_without_odometry_are_dropped_after_odom_wait() -> None:
 def test_odom_wait_must_not_be_negative() -> None:
     with pytest.raises(ValueError, match="odom_wait"):
         FeedConfig(odom_wait=-0.1)
+
+
+def keyframes(frame_ns: float, frames: int, lose: set[int] = frozenset()) -> list[int]:
+    """Stamps of the keyframes kept from ``frames`` camera frames ``frame_ns`` apart, each with its odometry;
+    a wanted frame whose index is in ``lose`` is lost as a bad image is (rejected instead of kept)."""
+    from gem_core.ingest.errors import InputRejected
+
+    feed = KeyframeFeed(CFG)
+    kept: list[int] = []
+    for k in range(frames):
+        stamp = int(round(k * frame_ns))
+        posed = feed.add_image(0, stamp, None).posed + feed.add_odometry(stamp, pose_at(stamp))
+        for frame in posed:
+            if not feed.wants(frame):
+                continue
+            if k in lose:
+                feed.reject(InputRejected(RejectReason.UNDECODABLE_IMAGE, "not a JPEG", camera=0))
+            elif feed.keep(frame):
+                kept.append(frame.stamp_ns)
+    return kept
+
+
+def test_a_lost_keyframe_does_not_move_the_later_ones() -> None:
+    """A keyframe lost to a bad image is stood in for by the next frame; the keyframes after it stay on the
+    0.5 s grid (before, each later keyframe moved by one camera frame, and two losses put them more than the
+    0.1 s gem-bag-infer matches labels within off the dataset's keyframes)."""
+    grid = [k * 6 * FRAME_NS for k in range(10)]
+    assert keyframes(FRAME_NS, 60) == grid
+    lost = keyframes(FRAME_NS, 60, lose={12, 36})          # the keyframes at 1.0 s and 3.0 s
+    assert lost == [s if s not in (grid[2], grid[6]) else s + FRAME_NS for s in grid]
+    assert len(keyframes(FRAME_NS, 60, lose={12, 13})) == 10   # two frames lost: the third stands in
+
+
+def test_keyframes_follow_a_stream_whose_period_drifts() -> None:
+    """The grid is phased on the last keyframe kept on its time, so a camera a little slower than 12 Hz (as a
+    recorded stream drifts against the nominal rate) keeps every 6th frame, as the rule before the grid did."""
+    slow = FRAME_NS * 1.012                                    # 6 frames = 0.506 s
+    assert keyframes(slow, 90) == [int(round(k * 6 * slow)) for k in range(15)]

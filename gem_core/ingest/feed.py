@@ -29,8 +29,12 @@ Rules (the node's; its parameters of the same names, :class:`FeedConfig`):
     ``odom_tolerance`` -> NO_ODOMETRY. The wait is in stamps, not frames: a node whose odometry callbacks
     fall behind its camera callbacks on a loaded CPU still poses every frame with the sample gem-bag-infer
     gives it;
-  * keyframes: with ``keyframes_only`` a frame enters the history when it is at least ``keyframe_period -
-    sync_tolerance`` after the last kept one; else every posed frame does;
+  * keyframes: with ``keyframes_only`` a frame enters the history when it is no more than ``sync_tolerance``
+    before the next keyframe time, else every posed frame does. The keyframe times are a grid of
+    ``keyframe_period`` phased on the last keyframe kept on its time (within ``sync_tolerance``): while none is
+    lost that is ``keyframe_period - sync_tolerance`` after the last kept one, following the stream's own
+    cadence; when a keyframe is lost (a bad image, no odometry) the next frame stands in for it and the later
+    keyframes stay on the grid instead of all moving by a camera frame;
   * each history (T frames, ``frame_dt`` apart, newest last) is handed out once;
   * LiDAR (only for a LiDAR-initialised model): the caller adds clouds already in the base frame
     (:meth:`KeyframeFeed.add_lidar`; :mod:`gem_core.ingest.lidar` reads them); the ``lidar_clouds`` newest by
@@ -149,7 +153,9 @@ class KeyframeFeed:
         self.newest_seen_ns: int | None = None
         self.last_kept_ns: int | None = None
         self.last_inferred_ns: int | None = None
-        self._keyframe_spacing_ns = (cfg.keyframe_period - cfg.sync_tolerance) * NS
+        self.phase_ns: int | None = None  # the last keyframe kept on its time: the grid of the next ones
+        self._period_ns = int(round(cfg.keyframe_period * NS))
+        self._sync_tol_ns = int(round(cfg.sync_tolerance * NS))
         self._time_jump_ns = cfg.time_jump_threshold * NS
         self._odom_wait_ns = cfg.odom_wait * NS
         self._on_reject = on_reject
@@ -173,7 +179,7 @@ class KeyframeFeed:
         self.history.reset()
         self.pending.clear()
         self.lidar.reset()
-        self.last_kept_ns = self.last_inferred_ns = None
+        self.last_kept_ns = self.last_inferred_ns = self.phase_ns = None
         if self._on_reset is not None:
             self._on_reset(why)
 
@@ -270,11 +276,20 @@ class KeyframeFeed:
         return LidarCloud(cloud.stamp_ns, cloud_at_observation(cloud.points, pose, frame.pose))
 
     # --- keyframes and history -------------------------------------------------------------------------
+    def next_keyframe_ns(self) -> int | None:
+        """The next keyframe time: the first point of the grid (``phase_ns`` + k ``keyframe_period``) more than
+        ``sync_tolerance`` after the last kept keyframe; None before the first keyframe."""
+        if self.last_kept_ns is None or self.phase_ns is None:
+            return None
+        k = (self.last_kept_ns - self.phase_ns + self._sync_tol_ns) // self._period_ns + 1
+        return self.phase_ns + k * self._period_ns
+
     def wants(self, frame: SyncedFrame) -> bool:
         """Whether a posed frame is to enter the history (a keyframe, or any frame without ``keyframes_only``)."""
-        if not self.cfg.keyframes_only or self.last_kept_ns is None:
+        due = self.next_keyframe_ns()
+        if not self.cfg.keyframes_only or due is None:
             return True
-        return frame.stamp_ns - self.last_kept_ns >= self._keyframe_spacing_ns
+        return frame.stamp_ns >= due - self._sync_tol_ns
 
     def keep(self, frame: SyncedFrame) -> bool:
         """Store a wanted (and prepared) frame in the history; False when it is rejected (OUT_OF_ORDER)."""
@@ -283,6 +298,9 @@ class KeyframeFeed:
         except InputRejected as exc:
             self.reject(exc)
             return False
+        due = self.next_keyframe_ns()
+        if due is None or abs(frame.stamp_ns - due) <= self._sync_tol_ns:
+            self.phase_ns = frame.stamp_ns  # on its time (or the first): the grid follows the stream's cadence
         self.last_kept_ns = frame.stamp_ns
         return True
 
