@@ -128,10 +128,15 @@ def replay_cmd(bag: Path, *args: str, delay: float = 1.0) -> list[str]:
 
 
 def rate_ratio(received: list[list[float]]) -> float:
-    """(wall time between first and last received) / (stamp time between them), over one pass."""
+    """Wall time per second of stamps over one pass: the median of the slopes between every two messages
+    (Theil-Sen), so that one message the probe took late on a loaded machine (the first one, delivered as the
+    subscription matched, measured 0.435 at --rate 2 from the end points alone) does not move it."""
     stamps = np.array([r[0] for r in received], dtype=np.float64) * 1e-9
-    walls = np.array([r[1] for r in received])
-    return (walls[-1] - walls[0]) / (stamps[-1] - stamps[0])
+    walls = np.array([r[1] for r in received], dtype=np.float64)
+    i, j = np.triu_indices(len(stamps), k=1)
+    ds = stamps[j] - stamps[i]
+    keep = ds > 0
+    return float(np.median((walls[j] - walls[i])[keep] / ds[keep]))
 
 
 def test_replay_timing_and_latched_tf_static(bag: Path, tmp_path: Path) -> None:
