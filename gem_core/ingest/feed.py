@@ -286,10 +286,10 @@ class KeyframeFeed:
 
     def wants(self, frame: SyncedFrame) -> bool:
         """Whether a posed frame is to enter the history (a keyframe, or any frame without ``keyframes_only``)."""
-        due = self.next_keyframe_ns()
-        if not self.cfg.keyframes_only or due is None:
+        if not self.cfg.keyframes_only:
             return True
-        return frame.stamp_ns >= due - self._sync_tol_ns
+        due = self.next_keyframe_ns()
+        return due is None or frame.stamp_ns >= due - self._sync_tol_ns
 
     def keep(self, frame: SyncedFrame) -> bool:
         """Store a wanted (and prepared) frame in the history; False when it is rejected (OUT_OF_ORDER)."""
